@@ -1,0 +1,220 @@
+"""One typed configuration tree for PhysDepth.
+
+Every ablation of the paper is one field here. The tree is saved in every checkpoint and can be
+read from / written to YAML; unknown keys and wrong types are refused with a one-line error.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration value or file is wrong (the message names it)."""
+
+
+@dataclass
+class ModelConfig:
+    """The depth network, the Physical Prior Module and the pose network."""
+
+    preset: str = "tiny"
+    encoder: str = "vit_tiny_patch16_224"      # timm model name of the base encoder
+    encoder_weights: str | None = None         # local .safetensors/.pth file, never a hub
+    neck_dim: int = 192                        # UniDepth-style neck width (1024 in paper presets)
+    decoder_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128, 256])
+    attention_heads: int = 4
+    num_scales: int = 4                        # multi-scale outputs (1, 1/2, 1/4, 1/8)
+    use_ppm: bool = True                       # False: the base MDE model alone
+    ppm_encoder: str = "convnext_atto"
+    ppm_weights: str | None = None
+    ppm_channels: str = "R"                    # R, G, B, RG, RB, GB, RGB
+    ppm_input: str = "fr"                      # "fr": f(R) head (identity at init); "r": raw R
+    mu_lambda: str = "pixel"                   # pixel | global | fixed
+    fixed_mu: float = 0.05
+    fixed_lambda: float = 1.0
+    pose_variant: str = "sfmlearner"           # sfmlearner | short
+    pose_channels: str = "R"
+    min_depth: float = 0.1                     # depth = 1/(alpha*sigmoid + beta)
+    max_depth: float = 80.0
+
+
+@dataclass
+class LossConfig:
+    """Weights and forms of the loss terms; a zero weight skips the term entirely."""
+
+    photometric: float = 1.0
+    rca: float = 1.0
+    velocity: float = 0.05
+    smoothness: float = 1e-3
+    photometric_channels: str = "R"
+    ssim_alpha: float = 0.85
+    automask: bool = True
+    rca_form: str = "exp"                      # exp | linear | quadratic
+    g: float = 1.3938
+    rca_detach_target: bool = True
+    rca_normalise: bool = True
+
+
+@dataclass
+class DataConfig:
+    """What to train on and at which size."""
+
+    spec: str = "synth:night"                  # synth:COND | folder:DIR | kitti:DIR | robotcar:DIR | nuscenes:DIR
+    height: int = 96
+    width: int = 320
+    batch_size: int = 4
+    num_workers: int = 1
+    train_samples: int = 4000                  # synthetic: samples per epoch
+    val_samples: int = 64
+    test_samples: int = 64
+    augment_attenuation: bool = False          # Model B of tab:blds_ablation
+    augment_max_beta: float = 0.05
+    flip: bool = True
+
+
+@dataclass
+class TrainConfig:
+    """The training engine (Lightning) settings."""
+
+    lr: float = 2e-4
+    max_steps: int = 1500
+    seed: int = 0
+    checkpoint_every: int = 100
+    log_every: int = 10
+    precision: str = "32-true"
+    accelerator: str = "auto"
+    devices: str = "auto"
+    strategy: str = "auto"
+    num_nodes: int = 1
+    max_nonfinite: int = 5                     # stop after this many non-finite losses in a row
+    eval_max_depth: float = 80.0
+    predictions_to_write: int = 4
+
+
+@dataclass
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+
+# The paper's presets; `tiny` is the CPU preset and the default.
+PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(encoder="vit_tiny_patch16_224", neck_dim=192, ppm_encoder="convnext_atto",
+                 decoder_channels=[16, 32, 64, 128, 256]),
+    "vitb32": dict(encoder="vit_base_patch32_224", neck_dim=1024, ppm_encoder="convnext_tiny",
+                   decoder_channels=[32, 64, 128, 256, 512]),
+    "vitb16": dict(encoder="vit_base_patch16_224", neck_dim=1024, ppm_encoder="convnext_tiny",
+                   decoder_channels=[32, 64, 128, 256, 512]),
+    "convnext-t": dict(encoder="convnext_tiny", neck_dim=1024, ppm_encoder="convnext_tiny",
+                       decoder_channels=[32, 64, 128, 256, 512]),
+    "midas": dict(encoder="vit_base_patch16_384", neck_dim=1024, ppm_encoder="convnext_tiny",
+                  decoder_channels=[32, 64, 128, 256, 512]),
+}
+
+
+def _coerce(value: Any, typ: Any, where: str) -> Any:
+    """Convert a YAML / command-line value to the field's declared type, or refuse."""
+    text = str(typ)
+    if isinstance(value, str) and typ is not str and "str" not in text.split("|")[0]:
+        try:
+            value = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{where}: cannot parse {value!r}") from exc
+    if value is None and "None" in text:
+        return None
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true/false, got {value!r}")
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if text.startswith("list"):
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, int) for v in value):
+            raise ConfigError(f"{where}: expected a list of integers, got {value!r}")
+        return list(value)
+    if typ is str or text.startswith("str"):
+        if not isinstance(value, (str, int, float)):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return str(value)
+    return value
+
+
+def _update(section: Any, values: dict[str, Any], where: str) -> None:
+    hints = get_type_hints(type(section))
+    for key, value in values.items():
+        if key not in hints:
+            known = ", ".join(hints)
+            raise ConfigError(f"{where}: unknown key {key!r} (known: {known})")
+        setattr(section, key, _coerce(value, hints[key], f"{where}.{key}"))
+
+
+def apply_preset(cfg: Config, preset: str) -> Config:
+    """Set the model fields of a named preset (refuses unknown names)."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+    cfg.model.preset = preset
+    _update(cfg.model, PRESETS[preset], f"preset {preset}")
+    return cfg
+
+
+def config_from_dict(data: dict[str, Any], where: str = "config") -> Config:
+    """Build a Config from a nested dict (as saved in checkpoints or YAML)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping at the top level")
+    cfg = Config()
+    model = data.get("model", {}) or {}
+    if "preset" in model:
+        apply_preset(cfg, str(model["preset"]))
+    for name, values in data.items():
+        if name not in ("model", "loss", "data", "train"):
+            raise ConfigError(f"{where}: unknown section {name!r} (known: model, loss, data, train)")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{where}: section {name!r} must be a mapping")
+        _update(getattr(cfg, name), values, f"{where}: {name}")
+    return cfg
+
+
+def load_config(path: str | Path) -> Config:
+    """Read a YAML config file; errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from exc
+    return config_from_dict(data, where=str(path))
+
+
+def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
+    """Apply `section.key=value` overrides from the command line."""
+    for item in overrides:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"override {item!r}: expected section.key=value, e.g. loss.rca=0")
+        dotted, value = item.split("=", 1)
+        section, key = dotted.split(".", 1)
+        if section not in ("model", "loss", "data", "train"):
+            raise ConfigError(f"override {item!r}: unknown section {section!r}")
+        if section == "model" and key == "preset":
+            apply_preset(cfg, value)
+            continue
+        _update(getattr(cfg, section), {key: value}, f"override {section}")
+    return cfg
