@@ -1,0 +1,103 @@
+"""Turn a data spec string (`synth:night`, `folder:DIR`, `kitti:DIR`, ...) into a dataset."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..errors import UserError
+
+KINDS = ("synth", "folder", "kitti", "robotcar", "nuscenes")
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """A parsed `--data` value: kind, location (a condition for synth, a folder otherwise) and
+    `key=value` options after a comma, e.g. `robotcar:/data/rc,max_depth=40`."""
+
+    kind: str
+    location: str
+    options: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def option_dict(self) -> dict[str, str]:
+        return dict(self.options)
+
+
+def parse_spec(spec: str) -> DataSpec:
+    """Parse and validate a data spec; the error names the spec and what is wrong."""
+    if ":" not in spec:
+        raise UserError(f"--data {spec!r}: expected KIND:WHERE with KIND one of {', '.join(KINDS)} "
+                        "(e.g. synth:night or folder:/path/to/data)")
+    kind, rest = spec.split(":", 1)
+    if kind not in KINDS:
+        raise UserError(f"--data {spec!r}: unknown data kind {kind!r} (known: {', '.join(KINDS)})")
+    location, *opts = rest.split(",")
+    options = []
+    for opt in opts:
+        if "=" not in opt:
+            raise UserError(f"--data {spec!r}: option {opt!r} must be key=value")
+        k, v = opt.split("=", 1)
+        options.append((k.strip(), v.strip()))
+    if not location:
+        raise UserError(f"--data {spec!r}: missing {'condition' if kind == 'synth' else 'folder'} after '{kind}:'")
+    if kind != "synth" and not Path(location).is_dir():
+        raise UserError(f"--data {spec!r}: folder {location} does not exist")
+    return DataSpec(kind, location, tuple(options))
+
+
+def _reader(kind: str):
+    if kind == "folder":
+        from .folder import FolderDataset
+        return FolderDataset
+    if kind == "kitti":
+        from .kitti import KittiDataset
+        return KittiDataset
+    if kind == "robotcar":
+        from .robotcar import RobotCarDataset
+        return RobotCarDataset
+    if kind == "nuscenes":
+        from .nuscenes import NuScenesDataset
+        return NuScenesDataset
+    raise AssertionError(kind)
+
+
+def _typed(value: str) -> Any:
+    import yaml
+    try:
+        return yaml.safe_load(value)
+    except yaml.YAMLError:
+        return value
+
+
+def build_dataset(spec: str, split: str, height: int, width: int, with_sources: bool = True,
+                  num_samples: int | None = None, seed: int = 0):
+    """Build the dataset named by `spec` for `split` at (height, width).
+
+    `num_samples` sizes the synthetic sets (ignored by real data); `seed` offsets the synthetic
+    world so runs can be repeated on other scenes.
+    """
+    parsed = parse_spec(spec)
+    options = {k: _typed(v) for k, v in parsed.options}
+    if parsed.kind == "synth":
+        from .synthetic import SyntheticDataset
+        return SyntheticDataset(condition=parsed.location, split=split,
+                                num_samples=num_samples or 64, height=height, width=width,
+                                seed=seed, with_sources=with_sources, **options)
+    reader = _reader(parsed.kind)
+    try:
+        return reader(parsed.location, split=split, height=height, width=width,
+                      with_sources=with_sources, **options)
+    except TypeError as exc:
+        raise UserError(f"--data {spec!r}: {exc}") from None
+
+
+def default_protocol(spec: str) -> dict[str, Any]:
+    """The evaluation protocol the field uses for this dataset (caps, crop, median scaling)."""
+    parsed = parse_spec(spec)
+    if parsed.kind in ("synth", "folder"):
+        proto: dict[str, Any] = dict(min_depth=1e-3, max_depth=80.0, crop=None, median_scaling=True)
+    else:
+        proto = dict(getattr(_reader(parsed.kind), "EVAL_PROTOCOL", {}))
+    proto["dataset"] = spec
+    return proto

@@ -1,0 +1,106 @@
+"""Atomic file output: a result file either appears complete or not at all.
+
+Every writer here renders into a temporary file in the destination folder (same file system, so
+the final ``os.replace`` is atomic) and removes the temporary file when anything fails.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Any
+
+from .errors import UserError
+
+
+def _prepare_parent(path: Path) -> None:
+    """Create the destination folder; refuse a destination that is an existing folder."""
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder, expected a file path")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{path.parent}: cannot create output folder ({exc.strerror or exc})") from exc
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success move it onto ``path``.
+
+    The temporary name keeps the suffix, so writers that infer the format from the name
+    (matplotlib, PIL) still work. On any exception the temporary file is deleted and ``path``
+    is left untouched (an older version of it survives intact).
+    """
+    path = Path(path)
+    _prepare_parent(path)
+    try:
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}",
+                                        dir=path.parent)
+    except OSError as exc:
+        raise UserError(f"{path}: cannot write here ({exc.strerror or exc})") from exc
+    os.close(fd)
+    tmp = Path(tmp_name)
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def atomic_open(path: str | os.PathLike, mode: str = "w", **kwargs: Any) -> Iterator[IO]:
+    """``open`` whose result appears at ``path`` only when the ``with`` block succeeds."""
+    if not mode.startswith(("w", "x")):
+        raise ValueError(f"atomic_open: mode must write a new file, got {mode!r}")
+    with atomic_path(path) as tmp:
+        with open(tmp, mode.replace("x", "w"), **kwargs) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def json_ready(obj: Any) -> Any:
+    """Turn a result tree into strict JSON values: NaN/Inf become null, tuples lists,
+    numpy/torch scalars and arrays Python numbers and lists, paths strings."""
+    if isinstance(obj, dict):
+        return {str(k): json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, bool) or obj is None or isinstance(obj, (str, int)):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if hasattr(obj, "tolist"):  # numpy arrays / scalars, torch tensors
+        return json_ready(obj.tolist())
+    raise TypeError(f"json_ready: cannot store a {type(obj).__name__} in JSON")
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int = 2) -> Path:
+    """Write ``obj`` as strict JSON (NaN → null) atomically; returns the path written."""
+    text = json.dumps(json_ready(obj), indent=indent, allow_nan=False) + "\n"  # fails before any file exists
+    with atomic_open(path, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    return Path(path)
+
+
+def save_figure_atomic(fig: Any, path: str | os.PathLike, **savefig_kwargs: Any) -> Path:
+    """Save a matplotlib figure atomically (format from the suffix of ``path``)."""
+    path = Path(path)
+    fmt = savefig_kwargs.pop("format", path.suffix.lstrip(".") or "png")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format=fmt, **savefig_kwargs)
+    return path

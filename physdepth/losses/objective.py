@@ -1,0 +1,170 @@
+"""The training objective: L = w_p·L_p + w_rca·L_rca + w_v·L_v + w_s·L_s.
+
+A term whose weight is 0, or whose inputs are missing (no PPM → no RCA, no sources → no
+photometric or velocity term), is not computed at all.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from physdepth.config import LossConfig
+from physdepth.errors import UserError
+from physdepth.geometry import pose_vec_to_matrix, warp
+from physdepth.losses.photometric import photometric_loss, reprojection_error, select_channels
+from physdepth.losses.rca import FR_EPS, rca_loss
+from physdepth.losses.smoothness import smoothness_loss
+from physdepth.losses.velocity import velocity_loss
+
+
+def _full(t: torch.Tensor | None) -> torch.Tensor | None:
+    """Losses run in at least float32, whatever autocast gave the network outputs."""
+    if t is not None and t.dtype in (torch.float16, torch.bfloat16):
+        return t.float()
+    return t
+
+
+def _disparities(output: Any) -> list[torch.Tensor]:
+    """Multi-scale disparities of a model output (from ``depths`` when none are given)."""
+    disps = getattr(output, "disparities", None)
+    if disps:
+        return [_full(d) for d in disps]
+    depths = getattr(output, "depths", None) or [output.depth]
+    return [1.0 / _full(d).clamp(min=1e-6) for d in depths]
+
+
+def _check_batch(batch: dict, sources: torch.Tensor | None) -> tuple[int, int, int]:
+    image = batch["image"]
+    if image.dim() != 4 or image.shape[1] != 3:
+        raise UserError(f"batch['image'] must be (B, 3, H, W), got {tuple(image.shape)}")
+    b, _, h, w = image.shape
+    if sources is not None and (sources.dim() != 5 or sources.shape[0] != b
+                                or sources.shape[2:] != image.shape[1:]):
+        raise UserError(f"batch['sources'] must be (B, S, 3, H, W) = ({b}, S, 3, {h}, {w}), "
+                        f"got {tuple(sources.shape)}")
+    return b, h, w
+
+
+def photometric_term(image: torch.Tensor, sources: torch.Tensor, K: torch.Tensor,
+                     disparities: list[torch.Tensor], axisangle: torch.Tensor,
+                     translation: torch.Tensor, cfg: LossConfig,
+                     min_depth: float = 0.1, max_depth: float = 80.0) -> tuple[torch.Tensor, dict]:
+    """Photometric loss averaged over scales, each scale's disparity upsampled to full size.
+
+    Returns the loss and diagnostics (automask and warp-validity fractions at full size).
+    """
+    batch, num_src, _, height, width = sources.shape
+    channels = getattr(cfg, "photometric_channels", "R")
+    alpha = getattr(cfg, "ssim_alpha", 0.85)
+    use_automask = getattr(cfg, "automask", True)
+    # Monodepth2 lets border-padded out-of-view samples compete; masking them is an option.
+    mask_out_of_view = getattr(cfg, "mask_out_of_view", False)
+
+    target = select_channels(image, channels)
+    src = select_channels(sources, channels)
+    T = pose_vec_to_matrix(axisangle, translation).reshape(-1, 4, 4)
+    K_rep = K[:, None].expand(batch, num_src, 3, 3).reshape(-1, 3, 3)
+    src_flat = src.flatten(0, 1)
+    identity = None
+    if use_automask:
+        # The same for every scale: compute once (the tie-break noise is added per scale).
+        tgt_rep = target.unsqueeze(1).expand_as(src).flatten(0, 1)
+        identity = reprojection_error(src_flat, tgt_rep, alpha).view(batch, num_src, height, width)
+
+    losses, diag = [], {}
+    for scale, disp in enumerate(disparities):
+        if disp.shape[-2:] != (height, width):
+            disp = F.interpolate(disp, size=(height, width), mode="bilinear", align_corners=False)
+        depth = 1.0 / disp.clamp(1.0 / max_depth, 1.0 / min_depth)
+        depth_rep = depth[:, None].expand(batch, num_src, 1, height, width).reshape(-1, 1, height, width)
+        warped, valid = warp(src_flat, depth_rep, T, K_rep)
+        warped = warped.view(batch, num_src, *target.shape[1:])
+        valid = valid.view(batch, num_src, 1, height, width)
+        result = photometric_loss(target, warped, src, valid=valid if mask_out_of_view else None,
+                                  alpha=alpha, automask=use_automask, identity=identity)
+        losses.append(result.loss)
+        if scale == 0:
+            diag["warp_valid_fraction"] = valid.float().mean().detach()
+            if result.automask is not None:
+                diag["automask_fraction"] = 1.0 - result.automask.float().mean().detach()
+    return torch.stack(losses).mean(), diag
+
+
+def smoothness_term(image: torch.Tensor, disparities: list[torch.Tensor]) -> torch.Tensor:
+    """Edge-aware smoothness per scale against the image resized to that scale, averaged."""
+    total = []
+    for scale, disp in enumerate(disparities):
+        img = image
+        if img.shape[-2:] != disp.shape[-2:]:
+            img = F.interpolate(image, size=disp.shape[-2:], mode="area")
+        total.append(smoothness_loss(disp, img, scale))
+    return torch.stack(total).mean()
+
+
+def compute_losses(batch: dict, output: Any, axisangle: torch.Tensor | None,
+                   translation: torch.Tensor | None, cfg: LossConfig,
+                   min_depth: float = 0.1, max_depth: float = 80.0) -> dict[str, Any]:
+    """Weighted sum of the PhysDepth losses for one batch.
+
+    Args:
+        batch: dict with ``image`` (B, 3, H, W), ``sources`` (B, S, 3, H, W), ``K`` (B, 3, 3)
+            and ``distance`` (B, S) (docs/interfaces.md).
+        output: model output with ``depth``, ``depths``/``disparities`` (full size first) and
+            ``d_r``, ``f_r`` (None without the PPM).
+        axisangle, translation: (B, S, 3) target→source motion from the pose network.
+        cfg: loss weights and forms; a 0 weight skips the term.
+        min_depth, max_depth: the depth range (disparities are clamped to it before warping;
+            the RCA term is normalised by max_depth).
+
+    Returns:
+        {"loss": scalar tensor with grad, "terms": {name: detached scalar}} with the unweighted
+        terms that were computed, plus diagnostics (``automask_fraction``: share of pixels
+        masked as static; ``warp_valid_fraction``; ``rca_valid_fraction``).
+    """
+    image = batch["image"]
+    sources = batch.get("sources")
+    _check_batch(batch, sources)
+    has_motion = (sources is not None and sources.shape[1] > 0
+                  and axisangle is not None and translation is not None)
+    disparities = _disparities(output)
+    weighted: list[torch.Tensor] = []
+    terms: dict[str, torch.Tensor] = {}
+
+    if cfg.photometric > 0 and has_motion:
+        value, diag = photometric_term(image, sources, batch["K"], disparities, _full(axisangle),
+                                       _full(translation), cfg, min_depth, max_depth)
+        weighted.append(cfg.photometric * value)
+        terms["photometric"] = value.detach()
+        terms.update(diag)
+
+    d_r = getattr(output, "d_r", None)
+    if cfg.rca > 0 and d_r is not None:
+        f_r = getattr(output, "f_r", None)
+        # Where f(R) sits on its clamp (black or saturated), d_R carries no radiance information.
+        valid = None if f_r is None else (f_r > FR_EPS) & (f_r < 1.0)
+        value = rca_loss(_full(d_r), _full(output.depth), valid, max_depth=max_depth,
+                         detach_target=cfg.rca_detach_target, normalise=cfg.rca_normalise)
+        weighted.append(cfg.rca * value)
+        terms["rca"] = value.detach()
+        if valid is not None:
+            terms["rca_valid_fraction"] = valid.float().mean().detach()
+
+    distance = batch.get("distance")
+    if cfg.velocity > 0 and translation is not None and distance is not None and translation.shape[1] > 0:
+        value = velocity_loss(_full(translation), distance.to(translation.device))
+        weighted.append(cfg.velocity * value)
+        terms["velocity"] = value.detach()
+
+    if cfg.smoothness > 0:
+        value = smoothness_term(image, disparities)
+        weighted.append(cfg.smoothness * value)
+        terms["smoothness"] = value.detach()
+
+    if weighted:
+        loss = torch.stack(weighted).sum()
+    else:
+        # Still part of the graph so a caller's backward() does not fail.
+        loss = output.depth.sum() * 0.0
+    return {"loss": loss, "terms": terms}

@@ -1,0 +1,133 @@
+"""Red Channel Attenuation (RCA): depth from attenuated radiance, and its loss.
+
+Forward models, all in terms of the optical depth τ = (μ/μ_ref)·d and I0 = exp(gλ − 1):
+
+* ``exp``       (Beer–Lambert, the paper's eq. rca loss r and c)  I = I0·exp(−μ·d)
+* ``linear``    (supp. eq. linear)                                 I = I0 / (a·τ + b)
+* ``quadratic`` (supp. eq. quadratic)                              I = I0 / (a·τ² + b·τ + c)
+
+How μ enters the two ablation forms is our decision (the paper gives them with fixed a, b, c
+only): the distance is scaled by μ/μ_ref, μ_ref = 0.05 m⁻¹ (the default fixed μ). So the
+paper's constants hold exactly at μ = μ_ref, a larger μ means stronger attenuation in every form,
+and the PPM's μ head receives a gradient in all three. For ``exp`` the scaling is the identity
+(μ·d = μ_ref·τ), so one rule covers all forms.
+
+Inverses (d_R) are computed in the log domain or in a cancellation-free form and clamped to
+(0, max_depth]; no input produces NaN or Inf.
+"""
+from __future__ import annotations
+
+import torch
+
+from physdepth.errors import UserError
+
+FORMS = ("exp", "linear", "quadratic")
+G_DEFAULT = 1.3938
+MU_REF = 0.05                      # m⁻¹; μ at which the paper's a, b, c apply
+LINEAR_AB = (0.0095, 0.05)         # supp. eq. linear
+QUADRATIC_ABC = (0.0095, 0.05, 1.0)  # supp. eq. quadratic
+FR_EPS = 1e-3                      # f(R) floor = the PPM's clamp (models/ppm.py F_EPS)
+MU_EPS = 1e-6
+DEPTH_FLOOR = 1e-3                 # d_R lower clamp, metres
+_LOG_RATIO_MAX = 30.0              # exp(30) ~ 1e13: finite, far beyond any max depth
+
+
+def _check_form(form: str) -> str:
+    if form not in FORMS:
+        raise UserError(f"unknown RCA form {form!r} (known: {', '.join(FORMS)})")
+    return form
+
+
+def _log_i0(lam: torch.Tensor | float, g: float) -> torch.Tensor | float:
+    """ln I0 = gλ − 1 (the paper's spherical-Gaussian model of I0, eq. sg)."""
+    return g * lam - 1.0
+
+
+def attenuation_forward(d: torch.Tensor, mu: torch.Tensor | float, lam: torch.Tensor | float,
+                        g: float = G_DEFAULT, form: str = "exp", mu_ref: float = MU_REF) -> torch.Tensor:
+    """Radiance I observed at distance d under the chosen attenuation model (see module doc).
+
+    Args:
+        d: distances in metres (any shape).
+        mu: attenuation coefficient(s) μ > 0, broadcastable to d.
+        lam: λ of I0 = exp(gλ − 1), broadcastable to d.
+        g: the SG constant g.
+        form: exp | linear | quadratic.
+        mu_ref: μ at which the linear/quadratic constants hold.
+    """
+    _check_form(form)
+    i0 = torch.exp(torch.as_tensor(_log_i0(lam, g), dtype=d.dtype, device=d.device))
+    if form == "exp":
+        return i0 * torch.exp(-mu * d)
+    tau = d * mu / mu_ref
+    if form == "linear":
+        a, b = LINEAR_AB
+        return i0 / (a * tau + b)
+    a, b, c = QUADRATIC_ABC
+    return i0 / (a * tau * tau + b * tau + c)
+
+
+def rca_depth(f_r: torch.Tensor, mu: torch.Tensor | float, lam: torch.Tensor | float,
+              g: float = G_DEFAULT, form: str = "exp", max_depth: float = 80.0,
+              mu_ref: float = MU_REF) -> torch.Tensor:
+    """Invert the attenuation model: the depth d_R at which radiance f(R) is observed.
+
+    ``exp``: d_R = −ln f(R)/μ + (gλ − 1)/μ (eq. rca loss r and c).
+    ``linear``/``quadratic``: solve for τ with Q = I0/f(R), then d = τ·μ_ref/μ (positive root for
+    the quadratic, in the form 2(Q − c)/(b + √(b² + 4a(Q − c))) that has no cancellation and a
+    denominator ≥ b).
+
+    Args:
+        f_r: radiance in (0, 1]; clamped to [FR_EPS, 1].
+        mu: μ, clamped to ≥ MU_EPS.
+        lam, g, form: as in :func:`attenuation_forward`.
+        max_depth: upper clamp of d_R.
+
+    Returns:
+        d_R, clamped to [DEPTH_FLOOR, max_depth], never NaN/Inf for finite inputs.
+    """
+    _check_form(form)
+    f = f_r.clamp(FR_EPS, 1.0)
+    mu_t = torch.as_tensor(mu, dtype=f.dtype, device=f.device).clamp(min=MU_EPS)
+    log_q = _log_i0(lam, g) - torch.log(f)  # ln(I0 / f)
+    if form == "exp":
+        depth = log_q / mu_t
+    else:
+        q = torch.exp(log_q.clamp(max=_LOG_RATIO_MAX))
+        if form == "linear":
+            a, b = LINEAR_AB
+            tau = (q - b) / a
+        else:
+            a, b, c = QUADRATIC_ABC
+            disc = (b * b + 4 * a * (q - c)).clamp(min=0.0)
+            tau = 2 * (q - c) / (b + torch.sqrt(disc + 1e-12))
+        depth = tau * mu_ref / mu_t
+    # Non-finite intermediate values (e.g. μ clamped to eps) become the far limit.
+    depth = torch.nan_to_num(depth, nan=max_depth, posinf=max_depth, neginf=DEPTH_FLOOR)
+    return depth.clamp(DEPTH_FLOOR, max_depth)
+
+
+def rca_loss(d_r: torch.Tensor, d_es: torch.Tensor, valid: torch.Tensor | None = None,
+             max_depth: float = 80.0, detach_target: bool = True, normalise: bool = True) -> torch.Tensor:
+    """L2 between the RCA depth d_R and the decoder depth d_ES over valid pixels.
+
+    Args:
+        d_r: (B, 1, H, W) depth from :func:`rca_depth` (PPM branch).
+        d_es: (B, 1, H, W) base-decoder depth.
+        valid: optional bool mask broadcastable to d_r.
+        max_depth: both depths are divided by it when ``normalise`` (keeps the term O(1)).
+        detach_target: stop the gradient into d_ES (RCA supervises the PPM, as the paper says).
+        normalise: divide by max_depth.
+
+    Returns:
+        scalar mean squared error; 0 (still connected to the graph) without valid pixels.
+    """
+    if d_r.shape != d_es.shape:
+        raise UserError(f"rca_loss: d_r {tuple(d_r.shape)} and d_es {tuple(d_es.shape)} differ in shape")
+    target = d_es.detach() if detach_target else d_es
+    scale = 1.0 / max_depth if normalise else 1.0
+    sq = ((d_r - target) * scale) ** 2
+    if valid is None:
+        return sq.mean()
+    weight = valid.expand_as(sq).to(sq.dtype)
+    return (sq * weight).sum() / weight.sum().clamp(min=1.0)

@@ -1,0 +1,117 @@
+"""The composed PhysDepth network (paper Fig. "network"): base MDE model + PPM + pose net."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from torch import nn
+
+from physdepth.config import PRESETS, ModelConfig
+from physdepth.errors import UserError
+from physdepth.losses.rca import rca_depth
+from physdepth.models.decoder import AttentionBlock, DepthDecoder
+from physdepth.models.encoders import UniDepthNeck, build_encoder, crop_to, pad_to_multiple
+from physdepth.models.output import DepthOutput
+from physdepth.models.pose import PoseNet
+from physdepth.models.ppm import PhysicalPriorModule
+
+STRIDE = 32      # the bottleneck stride; inputs are padded to a multiple of it
+
+
+class PhysDepth(nn.Module):
+    """Encoder -> UniDepth neck -> self-attention -> decoder (+ PPM features fused at strides
+    8, 16, 32 when ``cfg.use_ppm``), and the pose network.
+
+    ``forward(image)`` runs the depth network only; the pose network (``pose_net``) is used via
+    :meth:`pose`. Every parameter of the depth path is used by every ``forward`` and every
+    parameter of ``pose_net`` by every ``pose`` call, so DDP needs no ``find_unused_parameters``
+    as long as the training step calls both (the trainer does, every step).
+
+    Inputs whose H or W is not a multiple of 32 are padded (replicate, bottom / right) inside
+    ``forward`` and all outputs are cropped back to the input size (scale i to ceil(size/2^i)).
+
+    ``rca_form`` and ``rca_g`` (attributes, default "exp" and 1.3938) choose how ``d_r`` is
+    computed from f(R), mu, lam; the trainer may set them from the loss config.
+    """
+
+    def __init__(self, cfg: ModelConfig | None = None) -> None:
+        super().__init__()
+        cfg = cfg if cfg is not None else ModelConfig()
+        self.cfg = cfg
+        dec = list(cfg.decoder_channels)
+        if len(dec) != 5:
+            raise UserError(f"decoder_channels={dec}: need 5 widths (strides 1, 2, 4, 8, 16)")
+        self.encoder = build_encoder(cfg.encoder, cfg.encoder_weights,
+                                     skip_channels=(dec[2], dec[3], dec[4]))
+        self.neck = UniDepthNeck(self.encoder.channels[-1], cfg.neck_dim)
+        self.attention = AttentionBlock(cfg.neck_dim, cfg.attention_heads)
+        self.ppm = PhysicalPriorModule.from_config(cfg) if cfg.use_ppm else None
+        extra = dict(zip(self.ppm.feature_strides, self.ppm.feature_channels)) if self.ppm else {}
+        skips = dict(zip(self.encoder.strides[:3], self.encoder.channels[:3]))
+        self.decoder = DepthDecoder(cfg.neck_dim, skips, extra, dec, cfg.num_scales,
+                                    cfg.min_depth, cfg.max_depth)
+        self.pose_net = PoseNet(cfg.pose_channels, cfg.pose_variant)
+        self.rca_form: str = getattr(cfg, "rca_form", "exp")
+        self.rca_g: float = getattr(cfg, "rca_g", 1.3938)
+
+    def forward(self, image: torch.Tensor) -> DepthOutput:
+        """image (B,3,H,W) RGB in [0,1], any H, W >= 1 -> DepthOutput (see its docstring)."""
+        if image.dim() != 4 or image.shape[1] != 3:
+            raise UserError(f"model input: expected RGB images (B,3,H,W), got {tuple(image.shape)}")
+        padded, size = pad_to_multiple(image, STRIDE)
+        feats = self.encoder(padded)
+        bottleneck_size = (padded.shape[-2] // STRIDE, padded.shape[-1] // STRIDE)
+        x = self.attention(self.neck(feats[-1], bottleneck_size))
+        skips = dict(zip(self.encoder.strides[:3], feats[:3]))
+        ppm = self.ppm(padded) if self.ppm is not None else None
+        extra = dict(zip(self.ppm.feature_strides, ppm.features)) if ppm is not None else None
+        depths, disps = self.decoder(x, skips, extra)
+        depths = [crop_to(d, size, 2 ** i) for i, d in enumerate(depths)]
+        disps = [crop_to(d, size, 2 ** i) for i, d in enumerate(disps)]
+        out = DepthOutput(depth=depths[0], depths=depths, disparities=disps)
+        if ppm is not None:
+            out.f_r, out.mu, out.lam = (crop_to(t, size) for t in (ppm.f_r, ppm.mu, ppm.lam))
+            out.red = crop_to(ppm.red, size)
+            out.d_r = rca_depth(out.f_r, out.mu, out.lam, g=self.rca_g, form=self.rca_form,
+                                max_depth=self.cfg.max_depth)
+        return out
+
+    def pose(self, target: torch.Tensor,
+             sources: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """target (B,3,H,W), sources (B,S,3,H,W) -> (axisangle (B,S,3), translation (B,S,3)),
+        the motion from the target to each source."""
+        return self.pose_net(target, sources)
+
+
+def model_config(preset: str = "tiny", **overrides: Any) -> ModelConfig:
+    """A ModelConfig from a preset name plus field overrides (unknown names -> UserError)."""
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+    names = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise UserError(f"unknown model option(s) {', '.join(unknown)} "
+                        f"(known: {', '.join(sorted(names))})")
+    return dataclasses.replace(ModelConfig(), **{**PRESETS[preset], "preset": preset, **overrides})
+
+
+def create_model(preset: str = "tiny", **overrides: Any) -> PhysDepth:
+    """Build a PhysDepth model from a preset (tiny, vitb32, vitb16, convnext-t, midas) and
+    ModelConfig field overrides, e.g. ``create_model("tiny", use_ppm=False)``.
+
+    Weights are random unless ``encoder_weights`` / ``ppm_weights`` name LOCAL files. The
+    ``midas`` preset is the MiDaS-style backbone (ViT-B/16 at 384, the family of MiDaS'
+    DPT-hybrid/large encoders); its MiDaS weights must also come from a local file.
+    """
+    return PhysDepth(model_config(preset, **overrides))
+
+
+def from_config(cfg: "Config") -> PhysDepth:  # noqa: F821 (physdepth.config.Config)
+    """Build the model of a whole run config: the network from `cfg.model`, and the RCA forward
+    model (form, g) that turns f(R), mu, lam into d_R from `cfg.loss`, so that the `d_r` the
+    model outputs is the one the RCA loss trains."""
+    model = PhysDepth(cfg.model)
+    model.rca_form = cfg.loss.rca_form
+    model.rca_g = cfg.loss.g
+    return model

@@ -1,0 +1,59 @@
+"""Pose network (SfMLearner, supp. "Pose Estimation CNN").
+
+Each (target, source) pair is stacked along channels (the red channel by default, so 2 input
+channels) and mapped to 6 numbers: axis-angle rotation and translation of the motion from the
+target to the source. Stride-2 convolutions with ReLU, a 1x1 convolution to 6 channels with no
+activation, a global mean and a 0.01 output scaling (SfMLearner / Monodepth2) so the initial
+poses are near identity. ``variant="short"`` is the paper's shortened net: 2 convolutions + 1x1.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from physdepth.errors import UserError
+from physdepth.models.ppm import channel_indices
+
+VARIANTS = {
+    # (channels, kernel) of each stride-2 convolution
+    "sfmlearner": [(16, 7), (32, 5), (64, 3), (128, 3), (256, 3), (256, 3), (256, 3)],
+    "short": [(16, 7), (32, 5)],
+}
+OUTPUT_SCALE = 0.01
+
+
+class PoseNet(nn.Module):
+    """SfMLearner pose CNN on channel-stacked frame pairs.
+
+    Args:
+        channels: channel set used from each RGB frame (R, G, B, RG, RB, GB, RGB).
+        variant: "sfmlearner" (7 convolutions) or "short" (2 convolutions).
+    """
+
+    def __init__(self, channels: str = "R", variant: str = "sfmlearner") -> None:
+        super().__init__()
+        self.index = channel_indices(channels, "pose_channels")
+        if variant not in VARIANTS:
+            raise UserError(f"pose_variant={variant!r}: must be one of {', '.join(VARIANTS)}")
+        layers: list[nn.Module] = []
+        cin = 2 * len(self.index)
+        for cout, k in VARIANTS[variant]:
+            layers += [nn.Conv2d(cin, cout, k, stride=2, padding=k // 2), nn.ReLU(inplace=True)]
+            cin = cout
+        layers.append(nn.Conv2d(cin, 6, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, target: torch.Tensor,
+                sources: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """target (B,3,H,W), sources (B,S,3,H,W), RGB in [0,1] ->
+        (axisangle (B,S,3), translation (B,S,3)), motion target -> each source."""
+        if target.dim() != 4 or sources.dim() != 5 or sources.shape[0] != target.shape[0] \
+                or sources.shape[2:] != target.shape[1:]:
+            raise UserError(f"pose: expected target (B,3,H,W) and sources (B,S,3,H,W), got "
+                            f"{tuple(target.shape)} and {tuple(sources.shape)}")
+        b, s = sources.shape[:2]
+        tgt = target[:, self.index].unsqueeze(1).expand(b, s, -1, -1, -1)
+        pairs = torch.cat([tgt, sources[:, :, self.index]], 2).flatten(0, 1)
+        out = self.net((pairs - 0.45) / 0.225).mean((2, 3)) * OUTPUT_SCALE
+        out = out.view(b, s, 6)
+        return out[..., :3], out[..., 3:]

@@ -1,0 +1,188 @@
+"""Training on Lightning: a thin LightningModule that wires data, model and losses from the library.
+
+DDP across GPUs / nodes, checkpoint / resume, progress bars and loggers come from Lightning.
+The data order is a pure function of (seed, step), so `--resume` continues exactly.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+
+from .config import Config, config_from_dict
+from .data.registry import build_dataset
+from .data.sampler import ResumableSampler
+from .errors import UserError
+from .losses.objective import compute_losses
+from .models.physdepth import from_config
+
+log = logging.getLogger(__name__)
+CONFIG_KEY = "physdepth_config"
+
+
+class NonFiniteLossError(RuntimeError):
+    """Too many non-finite losses in a row: training stopped before weights were corrupted."""
+
+
+class PhysDepthModule(L.LightningModule):
+    """Self-supervised training of PhysDepth: photometric + RCA + velocity + smoothness."""
+
+    def __init__(self, physdepth_config: dict[str, Any]):
+        super().__init__()
+        # Saved as plain types so checkpoints load with torch.load(weights_only=True).
+        self.save_hyperparameters({CONFIG_KEY: physdepth_config})
+        self.cfg: Config = config_from_dict(physdepth_config)
+        self.model = from_config(self.cfg)
+        self.resume_step = 0
+        self.nonfinite_in_row = 0
+        self.nonfinite_total = 0
+
+    # ------------------------------------------------------------------ steps
+    def forward(self, image: torch.Tensor):
+        return self.model(image)
+
+    def _network_input(self, batch: dict) -> torch.Tensor:
+        """Model B of tab:blds_ablation: the depth network sees the target frame through
+        thickened air (beta ~ U[0, max]); the photometric loss still compares clean frames."""
+        image = batch["image"]
+        if not self.cfg.data.augment_attenuation:
+            return image
+        from .study import attenuate
+        with torch.no_grad():
+            depth = batch["depth"]
+            if depth.shape[-2:] != image.shape[-2:]:
+                depth = torch.nn.functional.interpolate(depth, size=image.shape[-2:], mode="nearest")
+            has_gt = batch["has_depth"].view(-1, 1, 1, 1)
+            if not bool(has_gt.all()):
+                own = self.model(image).depth.detach()
+                depth = torch.where(has_gt, depth, own)
+            beta = torch.rand(image.shape[0]).mul(self.cfg.data.augment_max_beta).tolist()
+            return torch.stack([attenuate(img, d, b, max_depth=self.cfg.model.max_depth)
+                                for img, d, b in zip(image, depth, beta)]).clamp(0, 1)
+
+    def training_step(self, batch: dict, batch_idx: int):
+        output = self.model(self._network_input(batch))
+        axisangle, translation = self.model.pose(batch["image"], batch["sources"])
+        result = compute_losses(batch, output, axisangle, translation, self.cfg.loss,
+                                min_depth=self.cfg.model.min_depth, max_depth=self.cfg.model.max_depth)
+        loss = result["loss"]
+        if not torch.isfinite(loss):
+            # Skip the step: returning None makes Lightning skip backward and the optimizer.
+            self.nonfinite_in_row += 1
+            self.nonfinite_total += 1
+            log.warning("non-finite loss at step %d (%d in a row, %d in all): step skipped",
+                        self.global_step, self.nonfinite_in_row, self.nonfinite_total)
+            if self.nonfinite_in_row >= self.cfg.train.max_nonfinite:
+                raise NonFiniteLossError(
+                    f"{self.nonfinite_in_row} non-finite losses in a row at step {self.global_step}: "
+                    "stopped (lower train.lr or check the data); last good checkpoint is kept")
+            return None
+        self.nonfinite_in_row = 0
+        bs = batch["image"].shape[0]
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
+        self.log_dict({f"train/{k}": v for k, v in result["terms"].items()}, batch_size=bs)
+        return loss
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        from .eval.metrics import depth_metrics
+        depth = self.model(batch["image"]).depth
+        gt = batch["depth"]
+        if depth.shape[-2:] != gt.shape[-2:]:
+            depth = torch.nn.functional.interpolate(depth, size=gt.shape[-2:], mode="bilinear",
+                                                    align_corners=False)
+        values = []
+        for p, g in zip(depth.float().cpu().numpy(), gt.float().cpu().numpy()):
+            m = depth_metrics(p[0], g[0], max_depth=self.cfg.train.eval_max_depth)
+            if m is not None:
+                values.append(m["abs_rel"])
+        if values:
+            self.log("val/abs_rel", float(sum(values) / len(values)), prog_bar=True,
+                     batch_size=len(values), sync_dist=True)
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.parameters(), lr=self.cfg.train.lr, betas=(0.9, 0.999))
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        # Called before the dataloaders are built: they skip what the run has already seen.
+        self.resume_step = int(checkpoint.get("global_step", 0))
+
+    # ------------------------------------------------------------------ data
+    def _dataset(self, split: str, with_sources: bool, num_samples: int):
+        d = self.cfg.data
+        return build_dataset(d.spec, split, d.height, d.width, with_sources=with_sources,
+                             num_samples=num_samples, seed=self.cfg.train.seed)
+
+    def train_dataloader(self):
+        d, t = self.cfg.data, self.cfg.train
+        dataset = self._dataset("train", True, d.train_samples)
+        world = self.trainer.world_size
+        total = t.max_steps * d.batch_size * world
+        sampler = ResumableSampler(len(dataset), total, seed=t.seed, rank=self.trainer.global_rank,
+                                   world=world, start=self.resume_step * d.batch_size * world)
+        return torch.utils.data.DataLoader(
+            dataset, batch_size=d.batch_size, sampler=sampler, num_workers=d.num_workers,
+            drop_last=True, persistent_workers=False, pin_memory=torch.cuda.is_available())
+
+    def val_dataloader(self):
+        d = self.cfg.data
+        try:
+            dataset = self._dataset("val", False, d.val_samples)
+        except UserError as exc:
+            log.warning("no validation set (%s): validation skipped", exc)
+            return []
+        return torch.utils.data.DataLoader(dataset, batch_size=d.batch_size, num_workers=0)
+
+
+def _callbacks(cfg: Config, run_dir: Path) -> list:
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, TQDMProgressBar
+    ckpt = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="step{step:07d}",
+                           auto_insert_metric_name=False, save_last=True, save_top_k=1,
+                           every_n_train_steps=cfg.train.checkpoint_every)
+    return [ckpt, TQDMProgressBar(refresh_rate=max(1, cfg.train.log_every)),
+            LearningRateMonitor(logging_interval="step")]
+
+
+def make_trainer(cfg: Config, run_dir: Path, progress: bool = True) -> L.Trainer:
+    """A Lightning Trainer from the config: strategy / devices / nodes go straight through."""
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+    t = cfg.train
+    devices: Any = t.devices
+    if isinstance(devices, str) and devices.isdigit():
+        devices = int(devices)
+    val_every = max(1, min(t.max_steps, 10 * t.checkpoint_every))
+    return L.Trainer(
+        max_steps=t.max_steps, max_epochs=-1, accelerator=t.accelerator, devices=devices,
+        strategy=t.strategy, num_nodes=t.num_nodes, precision=t.precision,
+        callbacks=_callbacks(cfg, run_dir),
+        logger=[CSVLogger(run_dir, name="logs", version=""),
+                TensorBoardLogger(run_dir, name="tensorboard", version="")],
+        log_every_n_steps=t.log_every, use_distributed_sampler=False,
+        enable_progress_bar=progress, num_sanity_val_steps=0,
+        val_check_interval=val_every, check_val_every_n_epoch=None,
+        limit_val_batches=max(1, math.ceil(cfg.data.val_samples / cfg.data.batch_size)),
+        enable_model_summary=False, default_root_dir=run_dir)
+
+
+def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool = True) -> Path:
+    """Train (or resume) a run in `run_dir`; returns the path of the final weights
+    (`run_dir/model.safetensors`, written by rank 0)."""
+    from .checkpoint import save_weights
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if resume and not last.is_file():
+        raise UserError(f"--resume: no checkpoint to resume from at {last}")
+    L.seed_everything(cfg.train.seed, workers=True, verbose=False)
+    (run_dir / "config.yaml").write_text(cfg.to_yaml())
+    module = PhysDepthModule(cfg.to_dict())
+    trainer = make_trainer(cfg, run_dir, progress)
+    trainer.fit(module, ckpt_path=str(last) if resume else None)
+    out = run_dir / "model.safetensors"
+    if trainer.is_global_zero:
+        save_weights(module.model, cfg, out, extra={"global_step": str(trainer.global_step),
+                                                    "nonfinite_steps": str(module.nonfinite_total)})
+    return out

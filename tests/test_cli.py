@@ -1,0 +1,110 @@
+"""End to end through the CLI: train a few steps, resume, evaluate, predict, and bad input."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from physdepth.cli import main
+
+SMALL = ["--height", "64", "--width", "128", "--batch-size", "2", "--no-progress",
+         "data.num_workers=0", "train.checkpoint_every=2", "data.train_samples=8",
+         "data.val_samples=2", "data.test_samples=2", "train.predictions_to_write=1"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "r"
+    assert main(["train", "--max-steps", "4", "--out", str(out), *SMALL]) == 0
+    return out
+
+
+def test_train_writes_weights_metrics_and_predictions(run_dir):
+    assert (run_dir / "model.safetensors").is_file()
+    assert (run_dir / "checkpoints" / "last.ckpt").is_file()
+    assert (run_dir / "config.yaml").is_file()
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert 0 < metrics["mean"]["abs_rel"] < 10
+    assert list((run_dir / "predictions").glob("*.png"))
+    assert (run_dir / "logs" / "metrics.csv").is_file()
+
+
+def test_resume_continues_to_the_new_step_count(run_dir):
+    assert main(["train", "--resume", "--max-steps", "6", "--out", str(run_dir), "--no-eval", *SMALL]) == 0
+    ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert ckpt["global_step"] == 6
+
+
+def test_train_refuses_to_overwrite_without_resume(run_dir, capsys):
+    assert main(["train", "--max-steps", "2", "--out", str(run_dir), *SMALL]) == 2
+    assert "pass --resume" in capsys.readouterr().err
+
+
+def test_evaluate_prints_protocol_and_writes_json(run_dir, tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    assert main(["evaluate", "--checkpoint", str(run_dir), "--data", "synth:night", "--json", str(out),
+                 "--max-depth", "50"]) == 0
+    text = capsys.readouterr().out
+    assert "abs_rel" in text and "median" in text.lower()
+    data = json.loads(out.read_text())
+    assert data["protocol"]["max_depth"] == 50
+
+
+def test_predict_images_folder_and_video(run_dir, tmp_path, capsys):
+    import cv2
+    rng = np.random.default_rng(0)
+    img = (rng.random((50, 70, 3)) * 255).astype(np.uint8)
+    Image.fromarray(img).save(tmp_path / "a.png")
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    Image.fromarray(img).convert("L").save(folder / "gray.png")
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+    for _ in range(3):
+        writer.write(np.ascontiguousarray(img[:48, :64, ::-1]))
+    writer.release()
+    out = tmp_path / "pred"
+    assert main(["predict", "--checkpoint", str(run_dir), str(tmp_path / "a.png"), str(folder),
+                 str(video), "--out", str(out), "--ply"]) == 0
+    depth = np.load(out / "a_depth.npy")
+    assert depth.shape == (50, 70) and depth.dtype == np.float32 and np.isfinite(depth).all()
+    d16 = np.asarray(Image.open(out / "a_depth16.png"))
+    assert np.allclose(d16 / 256.0, depth, atol=1 / 256)
+    assert (out / "folder" / "gray_depth.png").is_file()
+    assert len(list((out / "clip").glob("*_depth.npy"))) == 3
+    assert (out / "a.ply").read_bytes().startswith(b"ply")
+    assert "depth is" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["train", "--preset", "huge"], "unknown preset 'huge'"),
+    (["train", "--data", "mars:rocks"], "unknown data kind 'mars'"),
+    (["train", "--data", "folder:/does/not/exist"], "does not exist"),
+    (["train", "loss.rca=lots"], "expected a number"),
+])
+def test_user_errors_are_one_line(argv, needle, capsys, tmp_path):
+    assert main([*argv, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_predict_bad_inputs(run_dir, tmp_path, capsys):
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    badvideo = tmp_path / "bad.mp4"
+    badvideo.write_bytes(b"nope" * 100)
+    foreign = tmp_path / "foreign.ckpt"
+    torch.save({"state_dict": {"w": torch.zeros(1)}}, foreign)
+    cases = [
+        (["predict", "--checkpoint", str(run_dir), str(tmp_path / "missing.png"), "--out", str(tmp_path / "o1")], "missing.png"),
+        (["predict", "--checkpoint", str(run_dir), str(broken), "--out", str(tmp_path / "o2")], "cannot decode image"),
+        (["predict", "--checkpoint", str(run_dir), str(badvideo), "--out", str(tmp_path / "o3")], "cannot decode video"),
+        (["predict", "--checkpoint", str(foreign), str(broken), "--out", str(tmp_path / "o4")], "not a PhysDepth checkpoint"),
+    ]
+    for argv, needle in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert needle in err and len(err.splitlines()) == 1, err
+        assert not any(p.is_file() for p in (tmp_path / argv[-1]).rglob("*")) if (tmp_path / argv[-1]).exists() else True

@@ -1,0 +1,271 @@
+"""Tests of the PhysDepth networks: encoders, PPM, decoder, pose net and the composed model."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import timm
+import torch
+import torch.nn.functional as F
+from safetensors.torch import save_file
+
+from physdepth.config import PRESETS
+from physdepth.errors import UserError
+from physdepth.models import (DepthDecoder, PhysDepth, PhysicalPriorModule, PoseNet, ViTEncoder,
+                              create_model, depth_range_constants, logits_to_depth, model_config)
+from physdepth.models.ppm import CHANNEL_SETS, F_EPS
+
+G = 1.3938
+MIN_DEPTH = 1.0 / (10.0 + 0.0125)     # 0.09988 m, the sigmoid -> 1 limit
+
+
+@pytest.fixture(scope="module")
+def tiny() -> PhysDepth:
+    torch.manual_seed(0)
+    return create_model("tiny").eval()
+
+
+def _images(b: int, h: int, w: int, seed: int = 0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return 0.02 + 0.96 * torch.rand(b, 3, h, w, generator=gen)
+
+
+def _check_depth_output(out, b: int, h: int, w: int, num_scales: int = 4) -> None:
+    assert out.depth.shape == (b, 1, h, w)
+    assert len(out.depths) == len(out.disparities) == num_scales
+    for i, (d, disp) in enumerate(zip(out.depths, out.disparities)):
+        assert d.shape == (b, 1, math.ceil(h / 2 ** i), math.ceil(w / 2 ** i))
+        assert torch.isfinite(d).all()
+        assert d.min() > 0.0998 and d.max() <= 80.0
+        torch.testing.assert_close(disp, 1.0 / d)
+    assert out.depth is out.depths[0]
+
+
+def test_depth_constants_are_the_papers() -> None:
+    alpha, beta = depth_range_constants(0.1, 80.0)
+    assert alpha == pytest.approx(10.0) and beta == pytest.approx(0.0125)
+    depth, disp = logits_to_depth(torch.tensor([-50.0, 0.0, 50.0]))
+    assert depth[0].item() == pytest.approx(80.0)
+    assert depth[1].item() == pytest.approx(1 / (5 + 0.0125))
+    assert depth[2].item() == pytest.approx(MIN_DEPTH)
+    torch.testing.assert_close(disp, 1 / depth)
+    with pytest.raises(UserError, match="min_depth"):
+        depth_range_constants(80.0, 0.1)
+
+
+def test_tiny_forward_192x640_and_ppm_at_init(tiny: PhysDepth) -> None:
+    x = _images(1, 192, 640)
+    with torch.no_grad():
+        out = tiny(x)
+    _check_depth_output(out, 1, 192, 640)
+    # f(R) = R exactly at initialisation, mu and lambda start at the configured values.
+    assert torch.equal(out.red, x[:, :1])
+    assert torch.equal(out.f_r, x[:, :1])
+    assert (out.mu > 0).all()
+    torch.testing.assert_close(out.mu, torch.full_like(out.mu, 0.05))
+    assert torch.equal(out.lam, torch.ones_like(out.lam))
+    # d_R follows the exponential RCA form: -ln f(R)/mu + (g*lambda - 1)/mu, capped at max depth.
+    expected = ((-torch.log(out.f_r) + G * out.lam - 1) / out.mu).clamp(max=80.0)
+    torch.testing.assert_close(out.d_r, expected)
+    assert tiny.cfg.preset == "tiny" and tiny.cfg.encoder == PRESETS["tiny"]["encoder"]
+
+
+def test_non_divisible_size_is_padded_and_cropped(tiny: PhysDepth) -> None:
+    x = _images(1, 100, 330, seed=1)
+    with torch.no_grad():
+        out = tiny(x)
+        padded = tiny(F.pad(x, (0, 22, 0, 28), mode="replicate"))
+    _check_depth_output(out, 1, 100, 330)
+    assert out.f_r.shape == out.mu.shape == out.d_r.shape == (1, 1, 100, 330)
+    # Documented behaviour: the same as running the replicate-padded image and cropping.
+    torch.testing.assert_close(out.depth, padded.depth[..., :100, :330])
+    torch.testing.assert_close(out.depths[3], padded.depths[3][..., :13, :42])
+
+
+def test_black_and_saturated_images_give_finite_outputs(tiny: PhysDepth) -> None:
+    x = torch.stack([torch.zeros(3, 64, 96), torch.ones(3, 64, 96)])
+    with torch.no_grad():
+        out = tiny(x)
+    for t in (*out.depths, out.d_r, out.f_r, out.mu, out.lam):
+        assert torch.isfinite(t).all()
+    assert out.f_r[0].min() == F_EPS and out.f_r[1].max() == 1.0
+    assert (out.d_r > 0).all()
+
+
+@pytest.mark.parametrize("preset", [p for p in PRESETS if p != "tiny"])
+def test_paper_presets_build_and_run(preset: str) -> None:
+    torch.manual_seed(0)
+    model = create_model(preset).eval()
+    assert model.cfg.neck_dim == 1024 and model.neck.proj.out_features == 1024
+    with torch.no_grad():
+        _check_depth_output(model(_images(1, 64, 96)), 1, 64, 96)
+        out = model(_images(1, 40, 70))
+    _check_depth_output(out, 1, 40, 70)
+    assert out.f_r.shape == (1, 1, 40, 70)
+
+
+def test_without_ppm_is_the_base_model() -> None:
+    base = create_model("tiny", use_ppm=False)
+    assert base.ppm is None
+    assert not any(name.startswith("ppm.") for name, _ in base.named_parameters())
+    with torch.no_grad():
+        out = base(_images(2, 64, 96))
+    _check_depth_output(out, 2, 64, 96)
+    assert out.d_r is None and out.f_r is None and out.mu is None and out.lam is None
+    assert out.red is None
+
+
+def _ppm_names(ppm: PhysicalPriorModule) -> set[str]:
+    return {n for n, _ in ppm.named_parameters() if not n.startswith("backbone.")}
+
+
+def test_mu_lambda_modes() -> None:
+    x = _images(2, 64, 96)
+    fixed = PhysicalPriorModule(mu_lambda="fixed", fixed_mu=0.2, fixed_lambda=0.5)
+    out = fixed(x)
+    assert torch.equal(out.mu, torch.full((2, 1, 64, 96), 0.2))
+    assert torch.equal(out.lam, torch.full((2, 1, 64, 96), 0.5))
+    assert not out.mu.requires_grad and not out.lam.requires_grad
+    assert fixed.head.out.out_channels == 1             # only the f(R) residual
+
+    glob = PhysicalPriorModule(mu_lambda="global", fixed_mu=0.2, fixed_lambda=0.5)
+    out = glob(x)
+    assert {"mu_raw", "lam"} <= _ppm_names(glob)
+    torch.testing.assert_close(out.mu, torch.full_like(out.mu, 0.2))
+    (out.mu.mean() + out.lam.mean()).backward()
+    assert glob.mu_raw.grad is not None and glob.lam.grad.item() == pytest.approx(1.0)
+
+    pixel = PhysicalPriorModule(mu_lambda="pixel")
+    assert pixel.head.out.out_channels == 3 and "mu_raw" not in _ppm_names(pixel)
+    out = pixel(x)
+    assert (out.mu > 0).all() and out.mu.requires_grad
+
+    with pytest.raises(UserError, match="mu_lambda"):
+        PhysicalPriorModule(mu_lambda="per-image")
+
+
+def test_raw_r_input_and_no_unused_head() -> None:
+    ppm = PhysicalPriorModule(input_mode="r", mu_lambda="fixed")
+    assert ppm.head is None and _ppm_names(ppm) == set()
+    x = _images(1, 64, 96)
+    x[0, 0, :4, :4] = 0.0
+    out = ppm(x)
+    assert torch.equal(out.f_r, x[:, :1].clamp(F_EPS, 1.0))
+
+
+@pytest.mark.parametrize("channels", CHANNEL_SETS)
+def test_ppm_channel_sets(channels: str) -> None:
+    ppm = PhysicalPriorModule(channels=channels)
+    x = _images(1, 32, 64)
+    out = ppm(x)
+    idx = ["RGB".index(c) for c in channels]
+    assert ppm.backbone.stem_0.in_channels == len(channels)
+    assert torch.equal(out.red, x[:, idx])
+    torch.testing.assert_close(out.f_r, x[:, idx].mean(1, keepdim=True))
+    assert [f.shape[-1] for f in out.features] == [8, 4, 2]
+
+
+def test_bad_channel_set_is_a_user_error() -> None:
+    with pytest.raises(UserError, match="ppm_channels='NIR'"):
+        create_model("tiny", ppm_channels="NIR")
+
+
+def test_tiny_forward_backward_96x320_every_parameter_gets_a_finite_gradient() -> None:
+    torch.manual_seed(0)
+    model = create_model("tiny").train()
+    x, src = _images(2, 96, 320), _images(2 * 2, 96, 320, seed=3).view(2, 2, 3, 96, 320)
+    out = model(x)
+    axisangle, translation = model.pose(x, src)
+    loss = (sum(d.mean() for d in out.disparities) + out.d_r.mean() / 80 + out.f_r.mean()
+            + out.lam.mean() + axisangle.abs().sum() + translation.abs().sum())
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None]
+    assert missing == []        # DDP-safe: every parameter takes part in forward + pose
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters())
+    assert model.encoder.backbone.patch_embed.proj.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("variant,convs", [("sfmlearner", 7), ("short", 2)])
+def test_pose_net(variant: str, convs: int) -> None:
+    net = PoseNet("R", variant)
+    conv_layers = [m for m in net.net if isinstance(m, torch.nn.Conv2d)]
+    assert len(conv_layers) == convs + 1 and conv_layers[0].in_channels == 2
+    assert conv_layers[-1].kernel_size == (1, 1) and conv_layers[-1].out_channels == 6
+    assert not isinstance(net.net[-1], torch.nn.ReLU)     # no activation on the last layer
+    axisangle, translation = net(_images(2, 64, 96), _images(6, 64, 96).view(2, 3, 3, 64, 96))
+    assert axisangle.shape == translation.shape == (2, 3, 3)
+    assert translation.abs().max() < 0.05                  # 0.01 output scaling: near identity
+    with pytest.raises(UserError, match="sources"):
+        net(_images(2, 64, 96), _images(2, 64, 96))
+    assert PoseNet("RGB").net[0].in_channels == 6
+
+
+def test_pose_pairs_are_independent() -> None:
+    torch.manual_seed(0)
+    net = PoseNet()
+    tgt, srcs = _images(1, 64, 96), _images(2, 64, 96, seed=5).unsqueeze(0)
+    both = net(tgt, srcs)
+    first = net(tgt, srcs[:, :1])
+    torch.testing.assert_close(both[1][:, :1], first[1])
+
+
+def test_decoder_works_without_and_with_extra_features() -> None:
+    skips = {4: 8, 8: 8, 16: 8}
+    feats = {s: torch.rand(1, 8, 64 // s, 96 // s) for s in skips}
+    bottleneck = torch.rand(1, 16, 2, 3)
+    plain = DepthDecoder(16, skips, None, [4, 4, 8, 8, 8], num_scales=4)
+    depths, _ = plain(bottleneck, feats)
+    assert [d.shape[-2:] for d in depths] == [(64, 96), (32, 48), (16, 24), (8, 12)]
+    extra_ch = {8: 3, 16: 5, 32: 7}
+    fused = DepthDecoder(16, skips, extra_ch, [4, 4, 8, 8, 8], num_scales=2)
+    extra = {s: torch.rand(1, c, 64 // s, 96 // s) for s, c in extra_ch.items()}
+    depths, _ = fused(bottleneck, feats, extra)
+    assert len(depths) == 2 and depths[0].shape == (1, 1, 64, 96)
+    assert fused.up_convs[0][0].in_channels == 16 + 7
+
+
+def test_create_model_refuses_unknown_names() -> None:
+    with pytest.raises(UserError, match="unknown preset 'vit-huge'"):
+        create_model("vit-huge")
+    with pytest.raises(UserError, match="use_pmm"):
+        create_model("tiny", use_pmm=False)
+    cfg = model_config("vitb32", use_ppm=False)
+    assert cfg.encoder == "vit_base_patch32_224" and cfg.use_ppm is False
+
+
+def test_missing_weight_files_name_the_path(tmp_path) -> None:
+    missing = tmp_path / "nowhere" / "encoder.safetensors"
+    with pytest.raises(UserError, match=str(missing)):
+        create_model("tiny", encoder_weights=str(missing))
+    with pytest.raises(UserError, match="ppm.safetensors"):
+        PhysicalPriorModule(weights=str(tmp_path / "ppm.safetensors"))
+
+
+def test_local_ppm_weights_load_and_adapt_the_stem(tmp_path) -> None:
+    torch.manual_seed(1)
+    source = timm.create_model("convnext_atto", pretrained=False)
+    path = tmp_path / "convnext_atto.safetensors"
+    save_file({k: v.contiguous() for k, v in source.state_dict().items()}, str(path))
+    ppm = PhysicalPriorModule("convnext_atto", weights=str(path), channels="R")
+    stem = source.stem[0].weight
+    # in_chans = 1: timm sums the RGB kernels of the stem.
+    torch.testing.assert_close(ppm.backbone.stem_0.weight, stem.sum(1, keepdim=True))
+    block = "stages.2.blocks.3.conv_dw.weight"
+    assert torch.equal(ppm.backbone.state_dict()[block.replace("stages.", "stages_", 1)],
+                       source.state_dict()[block])
+    fresh = PhysicalPriorModule("convnext_atto", channels="R")
+    assert not torch.equal(fresh.backbone.stem_0.weight, ppm.backbone.stem_0.weight)
+
+
+def test_local_vit_weights_load(tmp_path) -> None:
+    torch.manual_seed(2)
+    source = timm.create_model("vit_tiny_patch16_224", pretrained=False)
+    path = tmp_path / "vit.safetensors"
+    save_file({k: v.contiguous() for k, v in source.state_dict().items()}, str(path))
+    enc = ViTEncoder("vit_tiny_patch16_224", weights=str(path))
+    assert torch.equal(enc.backbone.patch_embed.proj.weight, source.patch_embed.proj.weight)
+    assert torch.equal(enc.backbone.blocks[11].mlp.fc2.weight, source.blocks[11].mlp.fc2.weight)
+    bad = tmp_path / "bad.safetensors"
+    save_file({"nonsense": torch.zeros(2)}, str(bad))
+    with pytest.raises(UserError, match="bad.safetensors"):
+        ViTEncoder("vit_tiny_patch16_224", weights=str(bad))
