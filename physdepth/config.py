@@ -38,6 +38,8 @@ class ModelConfig:
     fixed_lambda: float = 1.0
     pose_variant: str = "sfmlearner"           # sfmlearner | short
     pose_channels: str = "R"
+    host: str = ""                             # "" = PhysDepth's own base; "resnet18" = Monodepth2-style host
+    plugin_mode: str = "fusion"                # with a host and use_ppm: fusion | refine (physdepth.plugin)
     min_depth: float = 0.1                     # depth = 1/(alpha*sigmoid + beta)
     max_depth: float = 80.0
 

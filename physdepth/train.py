@@ -137,13 +137,15 @@ class PhysDepthModule(L.LightningModule):
         return torch.utils.data.DataLoader(dataset, batch_size=d.batch_size, num_workers=0)
 
 
-def _callbacks(cfg: Config, run_dir: Path) -> list:
+def _callbacks(cfg: Config, run_dir: Path, progress: bool) -> list:
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, TQDMProgressBar
     ckpt = ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="step{step:07d}",
                            auto_insert_metric_name=False, save_last=True, save_top_k=1,
                            every_n_train_steps=cfg.train.checkpoint_every)
-    return [ckpt, TQDMProgressBar(refresh_rate=max(1, cfg.train.log_every)),
-            LearningRateMonitor(logging_interval="step")]
+    callbacks = [ckpt, LearningRateMonitor(logging_interval="step")]
+    if progress:
+        callbacks.append(TQDMProgressBar(refresh_rate=max(1, cfg.train.log_every)))
+    return callbacks
 
 
 def make_trainer(cfg: Config, run_dir: Path, progress: bool = True) -> L.Trainer:
@@ -157,7 +159,7 @@ def make_trainer(cfg: Config, run_dir: Path, progress: bool = True) -> L.Trainer
     return L.Trainer(
         max_steps=t.max_steps, max_epochs=-1, accelerator=t.accelerator, devices=devices,
         strategy=t.strategy, num_nodes=t.num_nodes, precision=t.precision,
-        callbacks=_callbacks(cfg, run_dir),
+        callbacks=_callbacks(cfg, run_dir, progress),
         logger=[CSVLogger(run_dir, name="logs", version=""),
                 TensorBoardLogger(run_dir, name="tensorboard", version="")],
         log_every_n_steps=t.log_every, use_distributed_sampler=False,

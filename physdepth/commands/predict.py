@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"physdepth predict: model {predictor.name}, depth is {scale}")
     count = 0
     K_used = None
-    for stem, rgb in tqdm(_frames(args.inputs, args.every), desc="predict", unit="frame"):
+    for stem, rgb in tqdm(_frames(args.inputs, args.every), desc="predict", unit="frame", disable=None):
         depth = predictor.predict(rgb)
         K = _intrinsics(args, *depth.shape) if args.ply else None
         K_used = K if K is not None else K_used

@@ -13,13 +13,13 @@ quantisation produces the image.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from ..errors import UserError
-from .synth_scene import (CAR, CURB, FACADE, GROUND_Y, POLE, ROAD, ROAD_HALF, SIDEWALK, SKY, Hits,
+from .synth_scene import (CAR, CURB, FACADE, GROUND_Y, POLE, ROAD, SIDEWALK, SKY, Hits,
                           Street)
 
 WAVELENGTHS_NM = np.array([650.0, 550.0, 450.0])
@@ -58,7 +58,6 @@ class Condition:
     qe: tuple = (0.55, 0.65, 0.38)          # quantum efficiency per channel (blue weakest)
     gamma: float = 2.2
     lights_on: bool = False                 # parked-car tail lights, brake lights
-    extras: dict = field(default_factory=dict)
 
     @property
     def beta(self) -> np.ndarray:
@@ -284,31 +283,6 @@ def _lamps(p: np.ndarray, nrm: np.ndarray, lamps: np.ndarray, intensity_rgb: np.
             e[c, a:b] += g * (intensity_rgb[c] * np.exp(-beta[c] * r))
     out = np.empty_like(p)
     out[order] = e.T
-    return out
-
-
-def _point_light(p, nrm, lpos, intensity_rgb, beta, profile_fn=None, reach: float | None = None,
-                 out: np.ndarray | None = None) -> np.ndarray:
-    """Add the irradiance of one point light, I·profile(w)·cos/r²·exp(−β_c r), to `out` (N, 3).
-
-    The extinction acts on the light path lamp → surface. With `reach`, points farther than that
-    are skipped (their contribution is negligible).
-    """
-    if out is None:
-        out = np.zeros(p.shape, np.float32)
-    v = (lpos.astype(np.float32) - p)
-    r2 = v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2]
-    sel = np.flatnonzero(r2 < reach * reach) if reach else np.arange(len(p))
-    if sel.size == 0:
-        return out
-    v, r2, n = v[sel], r2[sel], nrm[sel]
-    r = np.sqrt(r2)
-    w = v / r[:, None]
-    cos = np.maximum(n[:, 0] * w[:, 0] + n[:, 1] * w[:, 1] + n[:, 2] * w[:, 2], 0.0)
-    g = cos / r2
-    if profile_fn is not None:
-        g *= profile_fn(-w)
-    out[sel] += g[:, None] * np.asarray(intensity_rgb, np.float32) * np.exp(-r[:, None] * beta)
     return out
 
 

@@ -212,12 +212,3 @@ def write_synthetic(out: str | Path, condition: str = "night", sequences: int = 
     for split, seqs in assign_splits(sequences, tuple(splits)).items():
         write_split(root, split, [(f"seq{s:03d}", f) for s in seqs for f in range(1, frames - 1)])
     return root
-
-
-def describe(frames: Frames) -> str:
-    """One line about a clip (for logs)."""
-    d = frames.depth[frames.depth > 0]
-    return (f"{len(frames.rgb)} frames {frames.rgb.shape[2]}x{frames.rgb.shape[1]}, depth "
-            f"{d.min():.1f}-{d.max():.1f} m, step {np.nanmean(frames.distances):.2f} m"
-            if d.size else f"{len(frames.rgb)} frames, no depth")
-

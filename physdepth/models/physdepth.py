@@ -111,6 +111,9 @@ def from_config(cfg: "Config") -> PhysDepth:  # noqa: F821 (physdepth.config.Con
     """Build the model of a whole run config: the network from `cfg.model`, and the RCA forward
     model (form, g) that turns f(R), mu, lam into d_R from `cfg.loss`, so that the `d_r` the
     model outputs is the one the RCA loss trains."""
+    if cfg.model.host:
+        from ..plugin import build_plugged  # a host model with the PPM plugged in (SPEC §4)
+        return build_plugged(cfg)
     model = PhysDepth(cfg.model)
     model.rca_form = cfg.loss.rca_form
     model.rca_g = cfg.loss.g
