@@ -1,0 +1,114 @@
+"""Shared helpers of the benchmarks: machine description, paired interleaved timing, tables, JSON.
+
+Timing rule (the machine is shared and noisy): every candidate of a comparison is warmed up,
+then the candidates run interleaved, round after round (the order rotates each round so none
+always runs first), and the median of the rounds is reported. Ratios between candidates of the
+same run are what matter; absolute numbers drift with the machine's load.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+RESULTS = Path(__file__).resolve().parent / "results"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+
+
+def set_threads(threads: int) -> int:
+    """Fix torch's intra-op threads (and one inter-op thread) for the whole run."""
+    torch.set_num_threads(max(1, threads))
+    return torch.get_num_threads()
+
+
+def machine() -> dict[str, Any]:
+    """CPU model, core count, torch version and thread count (stored with every result)."""
+    model = platform.processor() or platform.machine()
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=5).stdout
+        model = next((line.split(":", 1)[1].strip() for line in out.splitlines()
+                      if line.startswith("Model name")), model)
+    except (OSError, subprocess.SubprocessError):
+        pass
+    info = {"cpu": model, "cores": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "python": platform.python_version()}
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(0)
+    return info
+
+
+def _sync() -> None:
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+
+
+def timed(fn: Callable[[], Any]) -> float:
+    """Seconds of one call of ``fn`` (CUDA synchronised on both sides when present)."""
+    _sync()
+    start = time.perf_counter()
+    fn()
+    _sync()
+    return time.perf_counter() - start
+
+
+def interleaved(candidates: dict[str, Callable[[], Any]], repeats: int = 5,
+                warmup: int = 1) -> dict[str, dict[str, float]]:
+    """Time each candidate ``repeats`` times, interleaved round by round after ``warmup`` calls.
+
+    Returns {name: {"median_s", "min_s", "max_s", "repeats"}}.
+    """
+    names = list(candidates)
+    for name in names:
+        for _ in range(warmup):
+            candidates[name]()
+    samples: dict[str, list[float]] = {n: [] for n in names}
+    for r in range(repeats):
+        order = names[r % len(names):] + names[:r % len(names)]   # rotate: no fixed first slot
+        for name in order:
+            samples[name].append(timed(candidates[name]))
+    return {n: {"median_s": statistics.median(s), "min_s": min(s), "max_s": max(s),
+                "repeats": len(s)} for n, s in samples.items()}
+
+
+def table(rows: Sequence[dict[str, Any]], columns: Sequence[str], title: str = "") -> str:
+    """A GitHub-markdown table of ``rows`` (floats with 3 significant digits)."""
+    def fmt(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.4g}"
+        return "" if v is None else str(v)
+    lines = [f"### {title}", ""] if title else []
+    lines += ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_results(name: str, payload: dict[str, Any]) -> Path:
+    """bench/results/<name>.json (atomic), with the machine description added."""
+    from physdepth.io import write_json_atomic
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    payload = {"bench": name, "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"),
+               **payload}
+    return write_json_atomic(RESULTS / f"{name}.json", payload)
+
+
+def verdict(value: float, limit: float, lower_is_better: bool = True) -> str:
+    """'met' / 'MISSED' for a target ``value <= limit`` (or ``>=``)."""
+    ok = value <= limit if lower_is_better else value >= limit
+    return "met" if ok else "MISSED"
+
+
+def resnet18_host(min_depth: float = 0.1, max_depth: float = 80.0) -> torch.nn.Module | None:
+    """The Monodepth2-style ResNet-18 baseline (physdepth.models.hosts), or None if absent."""
+    try:
+        from physdepth.models.hosts import Monodepth2ResNet18
+    except ImportError:
+        return None
+    return Monodepth2ResNet18(min_depth=min_depth, max_depth=max_depth)

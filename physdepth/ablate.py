@@ -1,0 +1,241 @@
+"""The paper's ablation rows, trained and evaluated at equal budget and seed on the synthetic world.
+
+Each row is a set of config overrides on the same base config. Data for each condition is
+rendered once to disk (generic folder format) and shared by all rows, so every row sees exactly
+the same frames. Every row trains, then is scored on val (for choosing settings) and on test
+(for reporting), and gets its attenuation-study score (Cov) on test. Results are written per row
+as they finish, so an interrupted run resumes where it stopped.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import UserError
+
+PHYSDEPTH = ["model.use_ppm=true", "loss.rca=1.0"]
+BASE = ["model.use_ppm=false", "loss.rca=0"]
+
+
+@dataclass(frozen=True)
+class Row:
+    """One ablation row: which table it belongs to, its label and its config overrides."""
+
+    table: str
+    label: str
+    overrides: tuple[str, ...]
+    condition: str = "night"
+
+    @property
+    def key(self) -> str:
+        return f"{self.condition}:{self.table}:{self.label}"
+
+
+def _rows() -> list[Row]:
+    r: list[Row] = []
+    add = lambda table, label, ov, cond="night": r.append(Row(table, label, tuple(ov), cond))  # noqa: E731
+    for cond in ("night", "fog", "day"):
+        add("main", "base", BASE, cond)
+        add("main", "+PPM", ["model.use_ppm=true", "loss.rca=0"], cond)
+        add("main", "+PPM+RCA (PhysDepth)", PHYSDEPTH, cond)
+    for ch in ("G", "B", "RG", "RGB"):
+        add("channel", f"PPM input {ch}", [*PHYSDEPTH, f"model.ppm_channels={ch}"])
+    for form in ("linear", "quadratic"):
+        add("attenuation", form, [*PHYSDEPTH, f"loss.rca_form={form}"])
+    add("fr", "R instead of f(R)", [*PHYSDEPTH, "model.ppm_input=r"])
+    add("mu_lambda", "global mu, lambda", [*PHYSDEPTH, "model.mu_lambda=global"])
+    add("mu_lambda", "fixed mu, lambda", [*PHYSDEPTH, "model.mu_lambda=fixed"])
+    for g in (1.0, 2.0):
+        add("g", f"g={g}", [*PHYSDEPTH, f"loss.g={g}"])
+    add("blds", "Model B (augment-only)", [*BASE, "data.augment_attenuation=true"])
+    add("plugin", "ResNet-18 host alone", ["model.host=resnet18", *BASE])
+    add("plugin", "ResNet-18 + plug-in (fusion)", ["model.host=resnet18", "model.plugin_mode=fusion", *PHYSDEPTH])
+    add("plugin", "ResNet-18 + plug-in (refine)", ["model.host=resnet18", "model.plugin_mode=refine", *PHYSDEPTH])
+    return r
+
+
+ROWS = _rows()
+# Rows that are the same run as another row (Model A = base, Model C = PhysDepth; the channel,
+# form, f(R), mu/lambda and g tables' reference row is PhysDepth with R, exp, f(R), pixel, 1.3938).
+ALIASES = {("blds", "Model A (baseline)"): ("main", "base"),
+           ("blds", "Model C (PhysDepth)"): ("main", "+PPM+RCA (PhysDepth)")}
+
+
+@dataclass
+class Budget:
+    """The equal training budget of every row."""
+
+    steps: int = 400
+    height: int = 64
+    width: int = 208
+    batch_size: int = 4
+    sequences: int = 60
+    frames: int = 12
+    eval_images: int = 48
+    study_images: int = 16
+    seeds: tuple[int, ...] = (0,)
+    repeat_tables: tuple[str, ...] = ("main",)
+    extra: tuple[str, ...] = field(default_factory=tuple)
+
+
+def select(rows: str) -> list[Row]:
+    """`all`, or a comma list of table names / conditions (e.g. `main,channel` or `night`)."""
+    if rows == "all":
+        return list(ROWS)
+    wanted = set(rows.split(","))
+    known = {r.table for r in ROWS} | {r.condition for r in ROWS}
+    unknown = wanted - known
+    if unknown:
+        raise UserError(f"--rows: unknown table or condition {', '.join(sorted(unknown))} "
+                        f"(known: {', '.join(sorted(known))}, or all)")
+    return [r for r in ROWS if r.table in wanted or r.condition in wanted]
+
+
+def prepare_data(out: Path, condition: str, budget: Budget) -> Path:
+    """Render the condition's train / val / test frames once (skipped when already there)."""
+    from .data.synthetic import write_synthetic
+    root = out / "data" / f"{condition}-{budget.width}x{budget.height}"
+    if not (root / "test.txt").is_file():
+        write_synthetic(root, condition=condition, sequences=budget.sequences, frames=budget.frames,
+                        width=budget.width, height=budget.height, seed=1000)
+    return root
+
+
+def _row_dir(out: Path, row: Row, seed: int) -> Path:
+    safe = "".join(c if c.isalnum() else "-" for c in f"{row.condition}-{row.table}-{row.label}")
+    return out / "runs" / f"{safe.strip('-').lower()}-s{seed}"
+
+
+def run_row(row: Row, seed: int, data_root: Path, run_dir: Path, budget: Budget, threads: int) -> dict:
+    """Train one row in a subprocess (its own torch threads), then score it; returns its result."""
+    result_path = run_dir / "result.json"
+    if result_path.is_file():
+        return json.loads(result_path.read_text())
+    t0 = time.time()
+    cmd = [sys.executable, "-m", "physdepth", "train", "--data", f"folder:{data_root}",
+           "--out", str(run_dir), "--max-steps", str(budget.steps), "--height", str(budget.height),
+           "--width", str(budget.width), "--batch-size", str(budget.batch_size), "--seed", str(seed),
+           "--no-eval", "--no-progress", "--accelerator", "cpu", "--devices", "1",
+           f"train.checkpoint_every={max(50, budget.steps // 4)}", "data.num_workers=1",
+           *row.overrides, *budget.extra]
+    if (run_dir / "checkpoints" / "last.ckpt").is_file() and not (run_dir / "model.safetensors").is_file():
+        cmd.append("--resume")
+    if not (run_dir / "model.safetensors").is_file():
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with open(run_dir / "train.log", "w") as log:
+            proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        if proc.returncode != 0:
+            raise RuntimeError(f"row {row.key} seed {seed} failed: see {run_dir / 'train.log'}")
+    train_s = time.time() - t0
+    result = {"row": row.key, "table": row.table, "label": row.label, "condition": row.condition,
+              "seed": seed, "overrides": list(row.overrides), "train_seconds": round(train_s, 1),
+              **score_run(run_dir, data_root, budget)}
+    from .io import write_json_atomic
+    write_json_atomic(result_path, result)
+    return result
+
+
+def score_run(run_dir: Path, data_root: Path, budget: Budget) -> dict[str, Any]:
+    """val + test Eigen metrics and the test attenuation-study score of a finished run."""
+    import torch
+
+    from .data.folder import FolderDataset
+    from .eval.evaluate import Protocol, evaluate
+    from .inference import load
+    from .study import DEFAULT_BETAS, attenuation_study
+    predictor = load(run_dir)
+    out: dict[str, Any] = {}
+    for split in ("val", "test"):
+        ds = FolderDataset(data_root, split, budget.height, budget.width, with_sources=False)
+        subset = torch.utils.data.Subset(ds, range(min(len(ds), budget.eval_images)))
+        proto = Protocol(split=split, dataset=f"folder:{data_root.name}", gt_source="synthetic z-depth")
+        out[split] = evaluate(predictor, subset, proto, batch_size=8, progress=False).mean
+    ds = FolderDataset(data_root, "test", budget.height, budget.width, with_sources=False)
+    study = attenuation_study({"row": predictor}, ds, DEFAULT_BETAS, max_images=budget.study_images,
+                              progress=False, level_batch=4)
+    row = study.models["row"].to_dict()
+    row.pop("per_image")
+    out["study"] = row
+    return out
+
+
+def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1) -> list[dict]:
+    """Run every row (and its seeds) with `jobs` trainings at a time; returns all results."""
+    out = Path(out)
+    conditions = sorted({r.condition for r in rows})
+    roots = {c: prepare_data(out, c, budget) for c in conditions}
+    tasks = []
+    for row in rows:
+        seeds = budget.seeds if row.table in budget.repeat_tables else budget.seeds[:1]
+        tasks += [(row, s) for s in seeds]
+    threads = max(1, (os.cpu_count() or 2) // jobs)
+    print(f"ablation: {len(tasks)} trainings of {budget.steps} steps at {budget.width}x{budget.height}, "
+          f"{jobs} at a time with {threads} thread(s) each → {out}")
+
+    def one(task):
+        row, seed = task
+        t = time.time()
+        res = run_row(row, seed, roots[row.condition], _row_dir(out, row, seed), budget, threads)
+        print(f"  done {row.key} seed {seed}: test abs_rel {res['test']['abs_rel']:.4f} "
+              f"({time.time() - t:.0f} s)", flush=True)
+        return res
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        results = list(pool.map(one, tasks))
+    from .io import write_json_atomic
+    write_json_atomic(out / "ablation.json", {"budget": budget.__dict__, "results": results})
+    return results
+
+
+TABLE_TITLES = {
+    "main": "Base vs +PPM vs +PPM+RCA (tab:OxforRobot-Night abl)",
+    "channel": "PPM input channel (tab:abl_channel); reference row: R = PhysDepth in the main table",
+    "attenuation": "Attenuation function (tab:attenuation function); reference: exponential = PhysDepth",
+    "fr": "f(R) vs R (tab:r and fr); reference: f(R) = PhysDepth",
+    "mu_lambda": "Learnable per-pixel vs global vs fixed mu, lambda; reference: per-pixel = PhysDepth",
+    "g": "g values; reference: g = 1.3938 = PhysDepth",
+    "blds": "Cov of Model A / B / C (tab:blds_ablation): A = base, C = PhysDepth (main table)",
+    "plugin": "Plug-in on a Monodepth2-style ResNet-18 host (tab:plug-in)",
+}
+
+
+def _stat(values: list[float]) -> str:
+    import numpy as np
+    values = [v for v in values if v is not None]
+    if not values:
+        return "–"
+    if len(values) == 1:
+        return f"{values[0]:.4f}"
+    return f"{np.mean(values):.4f} ± {np.std(values):.4f}"
+
+
+def format_report(results: list[dict], budget: Budget) -> str:
+    """Markdown tables: one per ablation table, rows × (val abs_rel, test metrics, Cov)."""
+    from collections import defaultdict
+    groups: dict[tuple[str, str], dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for res in results:
+        groups[(res["table"], res["condition"])][res["label"]].append(res)
+    lines = [f"Budget: {budget.steps} steps, batch {budget.batch_size}, {budget.width}×{budget.height}, "
+             f"tiny preset, Adam 2e-4; data: synthetic ({budget.sequences} sequences × {budget.frames} frames "
+             f"per condition, seed 1000), {budget.eval_images} val / test images, study on "
+             f"{budget.study_images} test images, β = 0…0.05 (11 levels). Metrics: median scaling, 0.001–80 m. "
+             "Values with ± are mean ± std over seeds.", ""]
+    for (table, cond), rows in groups.items():
+        lines += [f"### {TABLE_TITLES.get(table, table)} — {cond}", "",
+                  "| row | seeds | val abs_rel | test abs_rel | test sq_rel | test rmse | test a1 | Cov (mean ρ) | train s |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for label, rs in rows.items():
+            lines.append(
+                f"| {label} | {len(rs)} | {_stat([r['val']['abs_rel'] for r in rs])} | "
+                f"{_stat([r['test']['abs_rel'] for r in rs])} | {_stat([r['test']['sq_rel'] for r in rs])} | "
+                f"{_stat([r['test']['rmse'] for r in rs])} | {_stat([r['test']['a1'] for r in rs])} | "
+                f"{_stat([r['study']['score'] for r in rs])} | {sum(r['train_seconds'] for r in rs) / len(rs):.0f} |")
+        lines.append("")
+    return "\n".join(lines)

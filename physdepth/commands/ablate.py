@@ -1,0 +1,40 @@
+"""`physdepth ablate`: the paper's ablation rows at equal budget and seed, with a report."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..errors import UserError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="runs/ablation", help="output folder (resumable)")
+    p.add_argument("--rows", default="all", help="all, or tables / conditions: main,channel,attenuation,"
+                   "fr,mu_lambda,g,blds,plugin,night,fog,day")
+    p.add_argument("--steps", type=int, default=400, help="training steps per row")
+    p.add_argument("--height", type=int, default=64)
+    p.add_argument("--width", type=int, default=208)
+    p.add_argument("--seeds", default="0", help="comma list; repeated only for --repeat tables")
+    p.add_argument("--repeat", default="main", help="tables run for every seed")
+    p.add_argument("--jobs", type=int, default=1, help="trainings at a time (threads split between them)")
+    p.add_argument("--report", help="also write the markdown tables to this file")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..ablate import Budget, format_report, run_ablation, select
+    from ..io import atomic_open
+    try:
+        seeds = tuple(int(s) for s in args.seeds.split(","))
+    except ValueError:
+        raise UserError(f"--seeds {args.seeds!r}: expected integers like 0,1,2") from None
+    if args.steps < 1 or args.jobs < 1:
+        raise UserError("--steps and --jobs must be at least 1")
+    budget = Budget(steps=args.steps, height=args.height, width=args.width, seeds=seeds,
+                    repeat_tables=tuple(args.repeat.split(",")))
+    results = run_ablation(args.out, select(args.rows), budget, jobs=args.jobs)
+    report = format_report(results, budget)
+    print(report)
+    if args.report:
+        with atomic_open(Path(args.report)) as f:
+            f.write(report)
+    return 0

@@ -1,0 +1,320 @@
+"""ONNX export of the depth network, with a parity check, and an ONNX Runtime predictor.
+
+The exported graph takes images (B,3,H,W) float32 in [0,1] and returns depth (B,1,H,W) in
+metres, nothing else. The physdepth config, the input size and the metric flag are stored in the
+model's ``metadata_props`` so that `physdepth.load("model.onnx")` gives a Predictor-like object
+usable by `predict`, `evaluate` and `study`.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .config import Config, ConfigError, config_from_dict
+from .errors import UserError
+from .inference import _as_batch
+
+log = logging.getLogger(__name__)
+
+STRIDE = 32                 # the network's bottleneck stride (physdepth.models.physdepth.STRIDE)
+MAX_REL_ERROR = 1e-3        # parity bound between ONNX Runtime and PyTorch depth
+META_CONFIG = "physdepth_config"
+META_SIZE = "physdepth_input_size"
+META_METRIC = "physdepth_metric"
+META_NAME = "physdepth_name"
+META_DYNAMIC = "physdepth_dynamic"
+INPUT_NAME, OUTPUT_NAME = "images", "depth"
+
+
+class DepthOnly(nn.Module):
+    """Wraps a PhysDepth model so the graph maps images to depth only.
+
+    Padding to a multiple of 32 happens here, arithmetically (pad by (32 - H % 32) % 32, which is
+    0 for multiples), so the exported graph has no data-dependent branch: the model's own
+    ``if ph or pw`` padding would be traced for the example size only and break other sizes.
+    """
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        h, w = images.shape[-2:]
+        pad_h, pad_w = (STRIDE - h % STRIDE) % STRIDE, (STRIDE - w % STRIDE) % STRIDE
+        padded = F.pad(images, (0, pad_w, 0, pad_h), mode="replicate")
+        return self.model(padded).depth[..., :h, :w]
+
+
+@dataclass
+class ExportReport:
+    """What an export did and how closely ONNX Runtime matches PyTorch."""
+
+    path: Path
+    height: int
+    width: int
+    dynamic: bool
+    opset: int
+    max_abs_error: float            # metres, over all parity images and sizes
+    max_rel_error: float            # |onnx - torch| / torch, max over pixels
+    checks: list[str] = field(default_factory=list)   # one line per parity check
+    seconds: float = 0.0
+    size_bytes: int = 0
+    note: str = ""
+
+    def __str__(self) -> str:
+        lines = [f"exported {self.path} ({self.size_bytes / 1e6:.1f} MB, opset {self.opset}, "
+                 f"{self.seconds:.1f} s)",
+                 f"input size {self.height}x{self.width}; H/W/batch "
+                 + ("dynamic" if self.dynamic else "static (fixed size and batch 1)"),
+                 *(f"  parity {c}" for c in self.checks),
+                 f"max abs depth error {self.max_abs_error:.3g} m, max relative error "
+                 f"{self.max_rel_error:.3g} (limit {MAX_REL_ERROR:g})"]
+        if self.note:
+            lines.append(f"note: {self.note}")
+        return "\n".join(lines)
+
+
+def synthetic_looking_image(height: int, width: int, seed: int = 0) -> torch.Tensor:
+    """A (3,H,W) night-road-like image: dark sky gradient, lit road with lane marks, boxes, noise.
+
+    Parity on a structured image catches errors that random noise hides (e.g. in the decoder's
+    upsampling of smooth regions)."""
+    g = torch.Generator().manual_seed(seed)
+    y = torch.linspace(0, 1, height)[:, None].expand(height, width)
+    x = torch.linspace(-1, 1, width)[None, :].expand(height, width)
+    sky = 0.05 + 0.1 * (1 - y)
+    road = (y > 0.55).float() * (0.15 + 0.35 * (y - 0.55))
+    lane = ((x.abs() - 0.05 * (1 - y)).abs() < 0.01).float() * (y > 0.55).float() * 0.6
+    img = torch.stack([sky + road + lane, 0.8 * (sky + road) + lane, 0.6 * sky + 0.7 * road + lane])
+    for _ in range(4):   # a few "cars" / "buildings" with a light-source glow
+        h0, w0 = int(torch.randint(0, max(1, height // 2), (1,), generator=g)), \
+            int(torch.randint(0, max(1, width - width // 6), (1,), generator=g))
+        img[:, h0:h0 + height // 4, w0:w0 + width // 8] = torch.rand(3, 1, 1, generator=g) * 0.5
+    img = img + 0.02 * torch.randn(3, height, width, generator=g)
+    return img.clamp(0, 1)
+
+
+def _metadata(cfg: Config, height: int, width: int, name: str, dynamic: bool) -> dict[str, str]:
+    return {META_CONFIG: json.dumps(cfg.to_dict()), META_SIZE: json.dumps([height, width]),
+            META_METRIC: json.dumps(bool(cfg.loss.velocity > 0)), META_NAME: name,
+            META_DYNAMIC: json.dumps(dynamic)}
+
+
+def _resolve_model(checkpoint_or_model, cfg: Config | None) -> tuple[nn.Module, Config, str]:
+    """A (model, run config, name) from a checkpoint path or an in-memory model."""
+    if isinstance(checkpoint_or_model, nn.Module):
+        model = checkpoint_or_model
+        if cfg is None:   # an in-memory PhysDepth: its ModelConfig, the default rest
+            cfg = Config()
+            if getattr(model, "cfg", None) is not None:
+                cfg.model = model.cfg
+        return model.eval(), cfg, getattr(cfg.model, "preset", "physdepth")
+    from .checkpoint import load_model
+    path = Path(checkpoint_or_model)
+    model, loaded = load_model(path)
+    name = path.name if path.is_dir() else path.stem
+    if path.name in ("model.safetensors", "last.ckpt"):
+        name = path.parent.name if path.name == "model.safetensors" else path.parent.parent.name
+    return model, cfg or loaded, name
+
+
+def _torch_export(wrapper: nn.Module, height: int, width: int, dynamic: bool, opset: int,
+                  optimize: bool):
+    """Run the dynamo exporter; dynamic H/W/batch with a batch-2 example (a size-1 example dim
+    would be specialised to 1)."""
+    example = torch.rand(2 if dynamic else 1, 3, height, width)
+    kwargs = {}
+    if dynamic:
+        from torch.export import Dim
+        kwargs["dynamic_shapes"] = ({0: Dim("batch", min=1, max=1024),
+                                     2: Dim("height", min=STRIDE, max=8192),
+                                     3: Dim("width", min=STRIDE, max=8192)},)
+    return torch.onnx.export(wrapper, (example,), None, dynamo=True, opset_version=opset,
+                             input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                             external_data=False, optimize=optimize, verbose=False, **kwargs)
+
+
+def parity(reference: Callable[[torch.Tensor], torch.Tensor],
+           candidate: Callable[[torch.Tensor], torch.Tensor],
+           images: torch.Tensor) -> tuple[float, float]:
+    """(max abs error, max relative error) of candidate(images) against reference(images)."""
+    with torch.inference_mode():
+        ref = reference(images).float()
+    got = candidate(images).float()
+    if got.shape != ref.shape:
+        raise UserError(f"ONNX parity: output shape {tuple(got.shape)} != PyTorch {tuple(ref.shape)}")
+    if not bool(torch.isfinite(got).all()):
+        return float("inf"), float("inf")
+    diff = (got - ref).abs()
+    return float(diff.max()), float((diff / ref.abs().clamp(min=1e-6)).max())
+
+
+def _parity_images(height: int, width: int) -> torch.Tensor:
+    """A random and a synthetic-looking image, stacked (B=2)."""
+    rand = torch.rand(3, height, width, generator=torch.Generator().manual_seed(1))
+    return torch.stack([rand, synthetic_looking_image(height, width)])
+
+
+def _check(wrapper: nn.Module, session_path: Path, height: int, width: int,
+           dynamic: bool) -> tuple[float, float, list[str]]:
+    """Parity at the export size and, for a dynamic graph, at an odd size (exercises padding)."""
+    runner = _SessionRunner(session_path, threads=torch.get_num_threads())
+    sizes = [(height, width)]
+    if dynamic:
+        sizes.append((max(STRIDE, height // 2 + 5), max(STRIDE, width // 2 + 7)))
+    worst_abs, worst_rel, lines = 0.0, 0.0, []
+    for h, w in sizes:
+        a, r = parity(wrapper, runner, _parity_images(h, w))
+        lines.append(f"{h}x{w} (random + synthetic-looking image): max abs {a:.3g} m, max rel {r:.3g}")
+        worst_abs, worst_rel = max(worst_abs, a), max(worst_rel, r)
+    return worst_abs, worst_rel, lines
+
+
+def export_onnx(checkpoint_or_model, out_path: str | Path, height: int | None = None,
+                width: int | None = None, dynamic: bool = True, opset: int = 18,
+                cfg: Config | None = None, optimize: bool = True) -> ExportReport:
+    """Export a PhysDepth model (checkpoint path, run dir, or nn.Module) to one ONNX file.
+
+    Args:
+        checkpoint_or_model: run directory / .safetensors / .ckpt, or a PhysDepth module.
+        out_path: the .onnx file to write (atomically: temp file, parity check, rename).
+        height, width: export / inference size (default: the config's training size).
+        dynamic: dynamic batch, H and W; if the dynamic export fails, a static one is written
+            and the report says so.
+        opset: ONNX opset version.
+        cfg: the run config of an in-memory model (stored in the file's metadata).
+        optimize: run the ONNX graph optimiser of the exporter.
+
+    Raises:
+        UserError: unreadable checkpoint, bad size, or parity worse than 1e-3 relative.
+    """
+    start = time.perf_counter()
+    model, cfg, name = _resolve_model(checkpoint_or_model, cfg)
+    height = int(height if height is not None else cfg.data.height)
+    width = int(width if width is not None else cfg.data.width)
+    if height < 1 or width < 1:
+        raise UserError(f"export size {height}x{width}: height and width must be positive")
+    out_path = Path(out_path)
+    if out_path.suffix != ".onnx":
+        raise UserError(f"{out_path}: the output file must end in .onnx")
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    wrapper = DepthOnly(model.cpu().float().eval()).eval()
+    tmp = out_path.with_name(f".{out_path.stem}.tmp{os.getpid()}.onnx")
+    note = ""
+    try:
+        try:
+            program = _torch_export(wrapper, height, width, dynamic, opset, optimize)
+        except Exception as exc:  # noqa: BLE001 (any exporter failure: fall back to static)
+            if not dynamic:
+                raise UserError(f"ONNX export failed: {str(exc).splitlines()[0][:200]}") from exc
+            note = f"dynamic export failed ({type(exc).__name__}); exported static instead"
+            log.warning(note)
+            dynamic = False
+            program = _torch_export(wrapper, height, width, False, opset, optimize)
+        program.model.metadata_props.update(_metadata(cfg, height, width, name, dynamic))
+        program.save(str(tmp), external_data=False)
+        max_abs, max_rel, checks = _check(wrapper, tmp, height, width, dynamic)
+        if not max_rel <= MAX_REL_ERROR:
+            raise UserError(f"{out_path}: not written: ONNX Runtime depth differs from PyTorch by "
+                            f"{max_rel:.3g} relative (limit {MAX_REL_ERROR:g}; {max_abs:.3g} m abs)")
+        os.replace(tmp, out_path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return ExportReport(out_path, height, width, dynamic, opset, max_abs, max_rel, checks,
+                        time.perf_counter() - start, out_path.stat().st_size, note)
+
+
+class _SessionRunner:
+    """An ONNX Runtime session as a torch callable (B,3,H,W) → (B,1,H,W), at the given size.
+
+    A static graph takes a fixed batch: larger batches run in chunks, the last one padded."""
+
+    def __init__(self, path: Path, threads: int | None = None,
+                 providers: list[str] | None = None):
+        import onnxruntime as ort
+        options = ort.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = int(threads)
+            options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(path), sess_options=options,
+                                                providers=providers or ort.get_available_providers())
+        except Exception as exc:  # noqa: BLE001 (onnxruntime raises its own exception types)
+            raise UserError(f"{path}: not a readable ONNX model "
+                            f"({str(exc).strip().splitlines()[0][:160]})") from None
+        shape = self.session.get_inputs()[0].shape
+        self.fixed_batch = shape[0] if isinstance(shape[0], int) else None
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.detach().to("cpu", torch.float32).contiguous().numpy()
+        if self.fixed_batch is None:
+            return torch.from_numpy(self.session.run(None, {INPUT_NAME: x})[0])
+        n, b = x.shape[0], self.fixed_batch
+        outs = []
+        for i in range(0, n, b):
+            chunk = x[i:i + b]
+            if chunk.shape[0] < b:
+                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], b - chunk.shape[0], axis=0)])
+            outs.append(self.session.run(None, {INPUT_NAME: chunk})[0])
+        return torch.from_numpy(np.concatenate(outs)[:n])
+
+
+class OnnxPredictor:
+    """An exported PhysDepth model run with ONNX Runtime, with the Predictor interface.
+
+    ``predictor(images (B,3,H,W) in [0,1]) -> depth (B,1,H,W)`` metres (torch, CPU);
+    ``predictor.predict(image)`` → (H, W) float32 for numpy / PIL / tensor images.
+    Inputs are resized to ``input_size`` (the export size) and depth is resized back, as
+    `physdepth.inference.Predictor` does.
+    """
+
+    def __init__(self, path: str | Path, threads: int | None = None,
+                 providers: list[str] | None = None):
+        path = Path(path)
+        if not path.is_file():
+            raise UserError(f"{path}: ONNX model not found")
+        self.path = path
+        self.runner = _SessionRunner(path, threads or torch.get_num_threads(), providers)
+        meta = self.runner.session.get_modelmeta().custom_metadata_map
+        if META_CONFIG not in meta or META_SIZE not in meta:
+            raise UserError(f"{path}: not a PhysDepth ONNX export (no {META_CONFIG} / {META_SIZE} "
+                            "in its metadata; export with `physdepth export`)")
+        try:
+            self.cfg = config_from_dict(json.loads(meta[META_CONFIG]), where=f"{path} (config)")
+            h, w = json.loads(meta[META_SIZE])
+            self.metric = bool(json.loads(meta.get(META_METRIC, "false")))
+            self.dynamic = bool(json.loads(meta.get(META_DYNAMIC, "false")))
+        except (ConfigError, ValueError, TypeError) as exc:
+            raise UserError(f"{path}: unreadable PhysDepth metadata ({exc})") from None
+        self.input_size = (int(h), int(w))
+        self.name = meta.get(META_NAME) or path.stem
+        self.device = "cpu"
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor:
+        images = images.to("cpu", torch.float32)
+        size = tuple(images.shape[-2:])
+        if size != self.input_size:
+            # Same resize as physdepth.inference.Predictor (antialiased down, bilinear back).
+            images = F.interpolate(images, size=self.input_size, mode="bilinear",
+                                   align_corners=False, antialias=True)
+        depth = self.runner(images)
+        if size != self.input_size:
+            depth = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
+        return depth.float()
+
+    def predict(self, image) -> np.ndarray:
+        """Depth in metres (H, W) float32 for one image (numpy, PIL or tensor); a batch gives (B, H, W)."""
+        batch, single = _as_batch(image)
+        depth = self(batch)[:, 0].numpy()
+        return depth[0] if single else depth
