@@ -25,7 +25,7 @@ class ModelConfig:
     encoder: str = "vit_tiny_patch16_224"      # timm model name of the base encoder
     encoder_weights: str | None = None         # local .safetensors/.pth file, never a hub
     neck_dim: int = 192                        # UniDepth-style neck width (1024 in paper presets)
-    decoder_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128, 256])
+    decoder_channels: list[int] = field(default_factory=lambda: [16, 24, 48, 64, 96])
     attention_heads: int = 4
     num_scales: int = 4                        # multi-scale outputs (1, 1/2, 1/4, 1/8)
     use_ppm: bool = True                       # False: the base MDE model alone
@@ -114,7 +114,7 @@ class Config:
 # The paper's presets; `tiny` is the CPU preset and the default.
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(encoder="vit_tiny_patch16_224", neck_dim=192, ppm_encoder="convnext_atto",
-                 decoder_channels=[16, 32, 64, 128, 256]),
+                 decoder_channels=[16, 24, 48, 64, 96]),
     "vitb32": dict(encoder="vit_base_patch32_224", neck_dim=1024, ppm_encoder="convnext_tiny",
                    decoder_channels=[32, 64, 128, 256, 512]),
     "vitb16": dict(encoder="vit_base_patch16_224", neck_dim=1024, ppm_encoder="convnext_tiny",
