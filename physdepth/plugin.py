@@ -87,7 +87,8 @@ def pyramid(depth: torch.Tensor, num_scales: int) -> tuple[list[torch.Tensor], l
     for i in range(1, num_scales):
         s = (math.ceil(size[0] / 2 ** i), math.ceil(size[1] / 2 ** i))
         disps.append(F.adaptive_avg_pool2d(disp, s))
-    return [1.0 / d for d in disps], disps
+    # Scale 0 is the input itself (1/(1/d) is not always d in floating point).
+    return [depth] + [1.0 / d for d in disps[1:]], disps
 
 
 def _as_scales(result: Any, what: str) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -292,8 +293,9 @@ class RefinePlugin(_PhysicalOutputs):
         depth = getattr(result, "depth", result)
         if not isinstance(depth, torch.Tensor) or depth.dim() != 4 or depth.shape[1] != 1 \
                 or depth.shape[0] != image.shape[0]:
-            raise UserError(f"RefinePlugin: host must return depth ({image.shape[0]},1,H,W), got "
-                            f"{tuple(depth.shape) if isinstance(depth, torch.Tensor) else type(depth).__name__}")
+            got = tuple(depth.shape) if isinstance(depth, torch.Tensor) else type(depth).__name__
+            raise UserError(f"RefinePlugin: host must return depth ({image.shape[0]},1,H,W), "
+                            f"got {got}")
         if depth.shape[-2:] != image.shape[-2:]:
             depth = F.interpolate(depth, size=image.shape[-2:], mode="bilinear", align_corners=False)
         return depth.to(image.dtype)

@@ -77,6 +77,16 @@ class UserDepthNet(nn.Module):
 
 
 # ---------------------------------------------------------------- helpers
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One intra-op thread: on a shared 2-core machine, 2 threads spin against each other and
+    the small convolutions here run many times slower. Restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def batch() -> dict:
     data = SyntheticDataset("night", "train", num_samples=4, height=64, width=128)
@@ -127,16 +137,17 @@ def _assert_physical_output(out: DepthOutput, b: int, h: int, w: int, scales: in
 @pytest.mark.parametrize("mode", ["fusion", "refine"])
 def test_unseen_user_model_trains_in_both_modes(batch: dict, mode: str) -> None:
     torch.manual_seed(0)
+    pose = PoseNet(variant="short")             # small: keeps the test fast on 2 cores
     if mode == "fusion":
-        model: nn.Module = FusionPlugin(UserDepthNet(PPM_CHANNELS), _small_ppm(), PoseNet())
+        model: nn.Module = FusionPlugin(UserDepthNet(PPM_CHANNELS), _small_ppm(), pose)
     else:
-        model = RefinePlugin(UserDepthNet(), _small_ppm(), PoseNet(), train_host=True)
+        model = RefinePlugin(UserDepthNet(), _small_ppm(), pose, train_host=True, num_scales=2)
     history = _train(model, batch, steps=30)
     first, last = history[0], history[-1]
     assert all(math.isfinite(h["loss"]) for h in history)
     assert last["loss"] < 0.8 * first["loss"], [round(h["loss"], 4) for h in history]
     # Not only the RCA term: the self-supervised reprojection error drops too.
-    assert min(h["photometric"] for h in history[-5:]) < 0.97 * first["photometric"]
+    assert min(h["photometric"] for h in history[-5:]) < 0.9 * first["photometric"]
     assert last["rca"] < 0.5 * first["rca"]
 
 
@@ -149,21 +160,29 @@ def test_user_model_satisfies_protocol() -> None:
 def test_refine_output_equals_host_at_init() -> None:
     torch.manual_seed(1)
     host = UserDepthNet().eval()
-    image = torch.rand(2, 3, 50, 70)            # not a multiple of 32: padded and cropped back
+    image = torch.rand(2, 3, 64, 96)
     with torch.no_grad():
         expected = host(image)
         for wrapped in (RefinePlugin(host, _small_ppm()), RefinePlugin(lambda x: host(x), _small_ppm()),
                         RefinePlugin(lambda x: DepthOutput(depth=host(x)), _small_ppm())):
             out = wrapped.eval()(image)
             assert torch.equal(out.depth, expected)
-            _assert_physical_output(out, 2, 50, 70)
+            _assert_physical_output(out, 2, 64, 96)
+        # Any size (padded to 32 inside, cropped back), a host that is a plain function.
+        odd = torch.rand(1, 3, 50, 70)
+        def brightness_depth(x):
+            return 2.0 + 30.0 * x.mean(1, keepdim=True)
+        out = RefinePlugin(brightness_depth, _small_ppm()).eval()(odd)
+        assert torch.equal(out.depth, brightness_depth(odd))
+        _assert_physical_output(out, 1, 50, 70)
 
 
 def test_refine_frozen_host_only_plugin_trains(batch: dict) -> None:
     torch.manual_seed(2)
     host = UserDepthNet()
     before = {k: v.clone() for k, v in host.state_dict().items()}
-    model = RefinePlugin(host, _small_ppm(), PoseNet(), train_host=False).train()
+    model = RefinePlugin(host, _small_ppm(), PoseNet(variant="short"), train_host=False,
+                         num_scales=2).train()
     assert not host.training                    # BatchNorm statistics of the frozen host stay put
     assert all(not p.requires_grad for p in host.parameters())
     history = _train(model, batch, steps=3)
@@ -301,6 +320,8 @@ def test_build_plugged_every_combination_trains(batch: dict, use_ppm: bool, mode
     # DDP without find_unused_parameters: one forward + pose reaches every trainable parameter.
     unused = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
     assert unused == []
+    # A fresh build has the same tensors (what loading a checkpoint of the run relies on).
+    build_plugged(cfg).load_state_dict(model.state_dict(), strict=True)
 
 
 def test_build_plugged_refuses_unknown_host_and_mode() -> None:
