@@ -16,9 +16,8 @@ from collections import defaultdict
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from common import interleaved, machine, resnet18_host, set_threads, table, verdict, write_results
+from common import inference_models, interleaved, machine, set_threads, table, verdict, write_results
 
-from physdepth.models import create_model
 
 # Op-name fragments → family, checked in order (first match wins).
 FAMILIES = (
@@ -93,11 +92,7 @@ def main() -> None:
     start = time.perf_counter()
     peak = gemm_peak()
     peak_gflops = max(peak.values())
-    models = {"tiny": create_model("tiny").eval(),
-              "tiny (no PPM)": create_model("tiny", use_ppm=False).eval()}
-    host = resnet18_host()
-    if host is not None:
-        models["ResNet-18 (Monodepth2)"] = host.eval()
+    models = inference_models()
     rows = []
     for b in (1, 8):
         x = torch.rand(b, 3, 192, 640)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from common import interleaved, machine, resnet18_host, set_threads, table, verdict, write_results
+from common import inference_models, interleaved, machine, resnet18_host, set_threads, table, verdict, write_results
 
 from physdepth.models import create_model
 
@@ -36,11 +36,7 @@ def forward_fn(model: torch.nn.Module, x: torch.Tensor, autocast: bool = False):
 
 
 def part_latency(repeats: int) -> dict:
-    models = {"tiny": create_model("tiny").eval(),
-              "tiny (no PPM)": create_model("tiny", use_ppm=False).eval()}
-    host = resnet18_host()
-    if host is not None:
-        models["ResNet-18 (Monodepth2)"] = host.eval()
+    models = inference_models()
     rows = []
     for (h, w) in ((192, 640), (320, 1024)):
         for b in (1, 8):

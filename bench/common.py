@@ -112,3 +112,14 @@ def resnet18_host(min_depth: float = 0.1, max_depth: float = 80.0) -> torch.nn.M
     except ImportError:
         return None
     return Monodepth2ResNet18(min_depth=min_depth, max_depth=max_depth)
+
+
+def inference_models() -> dict[str, torch.nn.Module]:
+    """The three models every inference bench compares, in eval mode."""
+    from physdepth.models import create_model
+    models = {"tiny": create_model("tiny").eval(),
+              "tiny (no PPM)": create_model("tiny", use_ppm=False).eval()}
+    host = resnet18_host()
+    if host is not None:
+        models["ResNet-18 (Monodepth2)"] = host.eval()
+    return models

@@ -72,7 +72,7 @@ ALIASES = {("blds", "Model A (baseline)"): ("main", "base"),
 class Budget:
     """The equal training budget of every row."""
 
-    steps: int = 400
+    steps: int = 300
     height: int = 64
     width: int = 208
     batch_size: int = 4
@@ -81,7 +81,7 @@ class Budget:
     eval_images: int = 48
     study_images: int = 16
     seeds: tuple[int, ...] = (0,)
-    repeat_tables: tuple[str, ...] = ("main",)
+    repeat_tables: tuple[str, ...] = ("main",)      # repeated over seeds on night
     extra: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -174,7 +174,8 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
     roots = {c: prepare_data(out, c, budget) for c in conditions}
     tasks = []
     for row in rows:
-        seeds = budget.seeds if row.table in budget.repeat_tables else budget.seeds[:1]
+        repeated = row.table in budget.repeat_tables and row.condition == "night"
+        seeds = budget.seeds if repeated else budget.seeds[:1]
         tasks += [(row, s) for s in seeds]
     threads = max(1, (os.cpu_count() or 2) // jobs)
     print(f"ablation: {len(tasks)} trainings of {budget.steps} steps at {budget.width}x{budget.height}, "

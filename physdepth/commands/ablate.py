@@ -11,11 +11,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/ablation", help="output folder (resumable)")
     p.add_argument("--rows", default="all", help="all, or tables / conditions: main,channel,attenuation,"
                    "fr,mu_lambda,g,blds,plugin,night,fog,day")
-    p.add_argument("--steps", type=int, default=400, help="training steps per row")
+    p.add_argument("--steps", type=int, default=300, help="training steps per row")
     p.add_argument("--height", type=int, default=64)
     p.add_argument("--width", type=int, default=208)
     p.add_argument("--seeds", default="0", help="comma list; repeated only for --repeat tables")
-    p.add_argument("--repeat", default="main", help="tables run for every seed")
+    p.add_argument("--repeat", default="main", help="tables run for every seed (night condition)")
     p.add_argument("--jobs", type=int, default=1, help="trainings at a time (threads split between them)")
     p.add_argument("--report", help="also write the markdown tables to this file")
 
