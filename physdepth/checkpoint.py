@@ -56,22 +56,52 @@ def _read_safetensors(path: Path) -> tuple[dict, dict[str, torch.Tensor]]:
         raise UserError(f"{path}: not a readable safetensors file ({exc})") from None
     if CONFIG_KEY not in metadata:
         raise UserError(f"{path}: not a PhysDepth weights file (no {CONFIG_KEY} in its metadata)")
-    return json.loads(metadata[CONFIG_KEY]), tensors
+    try:
+        return json.loads(metadata[CONFIG_KEY]), tensors
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{path}: {CONFIG_KEY} metadata is not valid JSON ({exc})") from None
+
+
+def _unpickling_refusal(path: Path, exc: Exception) -> UserError:
+    """weights_only=True failed: a forbidden global (code) or bytes that are no pickle at all."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    code = next((ln for ln in lines if "GLOBAL" in ln), None)
+    if code is not None:
+        return UserError(f"{path}: refused: loading it would run code from the file ({code[:160]}); "
+                         "only plain tensors and values are accepted")
+    return UserError(f"{path}: not a readable checkpoint (not a PyTorch / Lightning file, or corrupted)")
 
 
 def _read_lightning(path: Path) -> tuple[dict, dict[str, torch.Tensor]]:
     try:
         ckpt = torch.load(str(path), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        raise UserError(f"{path}: refused: loading it would need to run code from the file "
-                        f"(only plain tensors and values are accepted; {str(exc).splitlines()[0][:120]})") from None
-    except (RuntimeError, EOFError, OSError, ValueError) as exc:
+        raise _unpickling_refusal(path, exc) from None
+    except (RuntimeError, EOFError, OSError, ValueError, IndexError, KeyError) as exc:
         raise UserError(f"{path}: not a readable checkpoint (truncated or another format: "
-                        f"{str(exc).splitlines()[0][:120]})") from None
+                        f"{str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__})") from None
     if not isinstance(ckpt, dict) or CONFIG_KEY not in (ckpt.get("hyper_parameters") or {}):
         raise UserError(f"{path}: not a PhysDepth checkpoint (another program's? no {CONFIG_KEY} inside)")
-    state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+    state_dict = ckpt.get("state_dict")
+    if not isinstance(state_dict, dict):
+        raise UserError(f"{path}: PhysDepth checkpoint without a state_dict (corrupted?)")
+    state = {k.removeprefix("model."): v for k, v in state_dict.items() if k.startswith("model.")}
     return ckpt["hyper_parameters"][CONFIG_KEY], state
+
+
+def _check_shapes(path: Path, model: torch.nn.Module, state: dict[str, torch.Tensor], preset: str) -> None:
+    """Refuse weights whose names or shapes do not fit the model the file's config describes
+    (load_state_dict would raise a size-mismatch RuntimeError even with strict=False)."""
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    wrong = [k for k in own if k in state and tuple(own[k].shape) != tuple(state[k].shape)]
+    if missing or unexpected or wrong:
+        example = (f"{wrong[0]}: file {tuple(state[wrong[0]].shape)} vs model {tuple(own[wrong[0]].shape)}"
+                   if wrong else (missing or unexpected)[0])
+        raise UserError(f"{path}: weights do not match preset {preset!r} of its config "
+                        f"({len(missing)} missing, {len(unexpected)} unexpected, {len(wrong)} "
+                        f"wrong-shape tensors, e.g. {example})")
 
 
 def load_model(path: str | Path) -> tuple[torch.nn.Module, Config]:
@@ -90,9 +120,6 @@ def load_model(path: str | Path) -> tuple[torch.nn.Module, Config]:
     cfg.model.encoder_weights = None
     cfg.model.ppm_weights = None
     model = from_config(cfg)
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise UserError(f"{path}: weights do not match preset {cfg.model.preset!r} "
-                        f"({len(missing)} missing, {len(unexpected)} unexpected tensors, "
-                        f"e.g. {(missing or unexpected)[0]})")
+    _check_shapes(path, model, state, cfg.model.preset)
+    model.load_state_dict(state, strict=True)
     return model.eval(), cfg

@@ -22,10 +22,23 @@ from .models.physdepth import from_config
 
 log = logging.getLogger(__name__)
 CONFIG_KEY = "physdepth_config"
+RNG_KEY = "physdepth_rng_state"
 
 
 class NonFiniteLossError(RuntimeError):
     """Too many non-finite losses in a row: training stopped before weights were corrupted."""
+
+
+class _RunSampler(ResumableSampler):
+    """ResumableSampler whose length is the whole run's, also when it starts part-way.
+
+    Lightning restores the epoch's batch index on resume and ends the epoch at len(dataloader);
+    with the length of only the remaining samples it would end the epoch early and start the
+    data over. With the full length the resumed epoch ends exactly where the uninterrupted one does.
+    """
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self.total, self.world))
 
 
 class PhysDepthModule(L.LightningModule):
@@ -40,6 +53,7 @@ class PhysDepthModule(L.LightningModule):
         self.resume_step = 0
         self.nonfinite_in_row = 0
         self.nonfinite_total = 0
+        self._pending_rng: dict | None = None
 
     # ------------------------------------------------------------------ steps
     def forward(self, image: torch.Tensor):
@@ -106,9 +120,26 @@ class PhysDepthModule(L.LightningModule):
     def configure_optimizers(self):
         return torch.optim.Adam(self.parameters(), lr=self.cfg.train.lr, betas=(0.9, 0.999))
 
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # The automask tie-break noise draws from torch's global RNG: keep its state, so a
+        # resumed run draws exactly what the uninterrupted run would have drawn.
+        checkpoint[RNG_KEY] = {"cpu": torch.get_rng_state()}
+        if torch.cuda.is_available():
+            checkpoint[RNG_KEY]["cuda"] = torch.cuda.get_rng_state_all()
+
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         # Called before the dataloaders are built: they skip what the run has already seen.
         self.resume_step = int(checkpoint.get("global_step", 0))
+        self._pending_rng = checkpoint.get(RNG_KEY)
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        # The RNG is restored here, not in on_load_checkpoint: creating the dataloader iterator
+        # in between draws from it.
+        state, self._pending_rng = getattr(self, "_pending_rng", None), None
+        if state is not None:
+            torch.set_rng_state(state["cpu"])
+            if "cuda" in state and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(state["cuda"])
 
     # ------------------------------------------------------------------ data
     def _dataset(self, split: str, with_sources: bool, num_samples: int):
@@ -121,7 +152,7 @@ class PhysDepthModule(L.LightningModule):
         dataset = self._dataset("train", True, d.train_samples)
         world = self.trainer.world_size
         total = t.max_steps * d.batch_size * world
-        sampler = ResumableSampler(len(dataset), total, seed=t.seed, rank=self.trainer.global_rank,
+        sampler = _RunSampler(len(dataset), total, seed=t.seed, rank=self.trainer.global_rank,
                                    world=world, start=self.resume_step * d.batch_size * world)
         return torch.utils.data.DataLoader(
             dataset, batch_size=d.batch_size, sampler=sampler, num_workers=d.num_workers,

@@ -23,9 +23,9 @@ def test_presets_apply_and_unknown_refused():
 
 
 def test_overrides_are_typed():
-    cfg = apply_overrides(Config(), ["loss.rca=0", "model.use_ppm=false", "data.height=64",
+    cfg = apply_overrides(Config(), ["loss.rca=0", "train.lr=1e-3", "model.use_ppm=false", "data.height=64",
                                      "model.preset=vitb16"])
-    assert cfg.loss.rca == 0.0 and isinstance(cfg.loss.rca, float)
+    assert cfg.loss.rca == 0.0 and isinstance(cfg.loss.rca, float) and cfg.train.lr == 1e-3
     assert cfg.model.use_ppm is False and cfg.data.height == 64
     assert cfg.model.neck_dim == 1024
 

@@ -97,8 +97,12 @@ def run(args: argparse.Namespace) -> int:
     check_output_file(args.json)
     if args.batch_size < 1:
         raise UserError(f"--batch-size must be >= 1, got {args.batch_size}")
+    dataset = None
+    if args.height and args.width:  # size known: refuse bad data before the (slow) model load
+        dataset = open_dataset(args, input_size(args, []))
     predictor = load(args.checkpoint)
-    dataset = open_dataset(args, input_size(args, [predictor]))
+    if dataset is None:
+        dataset = open_dataset(args, input_size(args, [predictor]))
     protocol = build_protocol(args, getattr(dataset, "dataset", dataset))
     result = evaluate(predictor, dataset, protocol, batch_size=args.batch_size,
                       progress=not args.no_progress)

@@ -2,13 +2,16 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import UserError
+from ..errors import DataError, UserError
+
+log = logging.getLogger(__name__)
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v"}
@@ -26,8 +29,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--every", type=int, default=1, help="video: predict every N-th frame")
 
 
-def _frames(inputs: list[str], every: int) -> Iterator[tuple[str, np.ndarray]]:
-    """(output stem, RGB uint8 frame) for every image and video frame, in order."""
+def _frames(inputs: list[str], every: int, skipped: list[str] | None = None) -> Iterator[tuple[str, np.ndarray]]:
+    """(output stem, RGB uint8 frame) for every image and video frame, in order.
+
+    An unreadable image inside a folder is skipped with a warning and its message appended to
+    `skipped` (one bad file must not stop a long run); a named image that cannot be read is an
+    error (run() checks named images before anything is written)."""
     from ..data.sample import load_rgb
     for item in inputs:
         path = Path(item)
@@ -36,7 +43,14 @@ def _frames(inputs: list[str], every: int) -> Iterator[tuple[str, np.ndarray]]:
             if not files:
                 raise UserError(f"{path}: folder has no images ({', '.join(sorted(IMAGE_EXTS))})")
             for f in files:
-                yield f"{path.name}/{f.stem}", (load_rgb(f) * 255 + 0.5).astype(np.uint8)
+                try:
+                    rgb = load_rgb(f)
+                except DataError as exc:
+                    log.warning("skipped: %s", exc)
+                    if skipped is not None:
+                        skipped.append(str(exc))
+                    continue
+                yield f"{path.name}/{f.stem}", (rgb * 255 + 0.5).astype(np.uint8)
         elif path.suffix.lower() in VIDEO_EXTS:
             yield from _video_frames(path, every)
         elif path.is_file():
@@ -88,22 +102,35 @@ def run(args: argparse.Namespace) -> int:
     from ..viz import save_depth_outputs
     if args.every < 1:
         raise UserError(f"--every {args.every}: must be at least 1")
+    from ..data.sample import load_rgb
+    if args.intrinsics or args.ply:
+        _intrinsics(args, 1, 1)  # refuse malformed --intrinsics / --fov before any work
     for item in args.inputs:  # refuse before writing anything
         if not Path(item).exists():
             raise UserError(f"{item}: input not found")
     predictor = load(args.checkpoint)
+    for item in args.inputs:  # a named image that cannot be read is refused before any output
+        path = Path(item)
+        if path.is_file() and path.suffix.lower() not in VIDEO_EXTS:
+            load_rgb(path)
     out = Path(args.out)
     scale = "metric (velocity-supervised, metres)" if predictor.metric else \
         "relative (up to scale: align with median scaling)"
     print(f"physdepth predict: model {predictor.name}, depth is {scale}")
     count = 0
     K_used = None
-    for stem, rgb in tqdm(_frames(args.inputs, args.every), desc="predict", unit="frame", disable=None):
+    skipped: list[str] = []
+    for stem, rgb in tqdm(_frames(args.inputs, args.every, skipped), desc="predict", unit="frame",
+                          disable=None):
         depth = predictor.predict(rgb)
         K = _intrinsics(args, *depth.shape) if args.ply else None
         K_used = K if K is not None else K_used
         save_depth_outputs(out / stem, depth, rgb, K)
         count += 1
+    if skipped:
+        if not count:
+            raise UserError(f"no readable image among the inputs ({len(skipped)} skipped; first: {skipped[0]})")
+        print(f"skipped {len(skipped)} unreadable image(s) in folders (named in the warnings above)")
     print(f"wrote {count} frame(s) to {out}/ (<name>_depth.png colour map, _depth.npy float32 metres, "
           f"_depth16.png uint16 metres×256{', .ply point cloud' if args.ply else ''})")
     if K_used is not None:

@@ -76,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
     ckpts = run_dir / "checkpoints"
     if not args.resume and ckpts.is_dir() and any(ckpts.iterdir()):
         raise UserError(f"{run_dir}: already holds checkpoints; pass --resume to continue it or choose another --out")
+    # Open the training data first: a bad dataset is refused before anything is written.
+    from ..data.registry import build_dataset
+    build_dataset(cfg.data.spec, "train", cfg.data.height, cfg.data.width, with_sources=True,
+                  num_samples=cfg.data.train_samples, seed=cfg.train.seed)
     print(f"physdepth train: preset {cfg.model.preset}, data {cfg.data.spec}, "
           f"{cfg.data.width}x{cfg.data.height}, batch {cfg.data.batch_size}, {cfg.train.max_steps} steps "
           f"→ {run_dir}")

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import DataError
+from ..safe_pickle import load_npz_array
 from .folder import read_depth_png
 from .triplets import Entry, Line, TripletDataset, check_K, check_split, is_static, parse_size, read_lines
 
@@ -282,7 +283,7 @@ class KittiDataset(TripletDataset):
         if isinstance(entry.depth, Path):
             return read_depth_png(entry.depth)
         if self._npz_maps is None:  # loaded once per process (each DataLoader worker has its own)
-            # Monodepth2 writes ragged maps as an object array, which needs pickle to load.
-            with np.load(self.npz_path, allow_pickle=True) as z:
-                self._npz_maps = z["data"]
+            # Monodepth2 writes ragged maps as an object array, which needs pickle to load:
+            # read it with an Unpickler that can build numpy arrays and nothing else.
+            self._npz_maps = load_npz_array(self.npz_path, "data")
         return np.asarray(self._npz_maps[entry.depth], dtype=np.float32)

@@ -1,0 +1,518 @@
+"""A bad-input corpus run through the CLI: every case is handled as documented or refused cleanly.
+
+Each case builds its own broken input (images, depth ground truth, split files, intrinsics,
+configs, checkpoints) and runs `physdepth.cli.main` in-process. Checked for every case: the exit
+code (0 = converted / skipped, 2 = refused), a one-line error naming the file or value on
+refusal, no traceback, and no output files left behind by a refusal.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from physdepth.cli import main
+from physdepth.data.folder import write_calib, write_frame, write_split
+from physdepth.data.sample import clean_depth
+
+from fixtures_datasets import RC_SCENE, RC_TEST, make_robotcar, rc_ts
+
+SIZE = ["--height", "64", "--width", "128"]
+SMALL = [*SIZE, "--batch-size", "2", "--no-progress", "data.num_workers=0", "train.checkpoint_every=2",
+         "data.train_samples=8", "data.val_samples=2", "data.test_samples=2", "train.predictions_to_write=0"]
+H, W = 48, 96  # stored size of the folder dataset's images (the model runs at 64×128)
+
+
+# ----------------------------------------------------------------------------- fixtures
+def _texture(seed: int, h: int = H, w: int = W) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    base = rng.random((h // 4, w // 4, 3))
+    return (np.kron(base, np.ones((4, 4, 1))) * 255).astype(np.uint8)
+
+
+def _depth(frame: int, h: int = H, w: int = W) -> np.ndarray:
+    r, c = np.mgrid[0:h, 0:w].astype(np.float32)
+    return (4.0 + frame + 0.1 * c + 0.05 * r).astype(np.float32)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Intra-op threads only contend on the shared 2-core CI box (a 5x slowdown measured)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def folder_data(tmp_path_factory) -> Path:
+    """Folder-format dataset: one sequence of 4 frames with depth; train lists all 4 (frames 0
+    and 3 have no t−1 / t+1 and must be skipped with a counted warning), test lists 1 and 2."""
+    root = tmp_path_factory.mktemp("folder") / "data"
+    for f in range(4):
+        write_frame(root, "s0", f, _texture(f), _depth(f))
+    write_calib(root / "calib.json", np.array([[80.0, 0, W / 2], [0, 80.0, H / 2], [0, 0, 1]]))
+    write_split(root, "train", [("s0", f) for f in range(4)])
+    write_split(root, "test", [("s0", 1), ("s0", 2)])
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, folder_data):
+    """A 2-step run on the folder dataset; returns (run dir, log records of the training)."""
+    out = tmp_path_factory.mktemp("run") / "r"
+    records: list[logging.LogRecord] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record)
+
+    handler = Keep(logging.WARNING)
+    logging.getLogger("physdepth").addHandler(handler)
+    try:
+        rc = main(["train", "--data", f"folder:{folder_data}", "--max-steps", "2", "--no-eval",
+                   "--out", str(out), *SMALL])
+    finally:
+        logging.getLogger("physdepth").removeHandler(handler)
+    assert rc == 0
+    return out, [r.getMessage() for r in records]
+
+
+@pytest.fixture(scope="module")
+def run_dir(trained) -> Path:
+    return trained[0]
+
+
+def test_sequence_ends_are_skipped_and_counted(trained):
+    """Split lines at sequence ends have no t−1 / t+1: training skips them with one counted warning."""
+    run, messages = trained
+    assert (run / "model.safetensors").is_file()
+    assert any("skipped 2 of 4 frames without both neighbours" in m for m in messages), messages
+
+
+# ----------------------------------------------------------------------------- the corpus
+@dataclass
+class Ctx:
+    """What a case may use: the trained run, a clean copy of the dataset, a scratch folder."""
+
+    tmp: Path
+    run: Path
+    folder_data: Path
+
+    def data_copy(self) -> Path:
+        dst = self.tmp / "data"
+        if not dst.exists():
+            shutil.copytree(self.folder_data, dst)
+        return dst
+
+    def good_png(self) -> Path:
+        p = self.tmp / "good.png"
+        Image.fromarray(_texture(7)).save(p)
+        return p
+
+
+@dataclass
+class Case:
+    """One bad input. `build(ctx)` writes it and returns the argv; `out` names the output the
+    command would write (relative to ctx.tmp); `expect` = exit code; `needles` must all appear in
+    the one error line (refusals) or in stdout (rc 0); `check(ctx)` asserts what a handled case wrote."""
+
+    id: str
+    category: str
+    build: Callable[[Ctx], list[str]]
+    expect: int
+    needles: tuple[str, ...] = ()
+    out: str = "out"
+    check: Callable[[Ctx], None] | None = None
+    behaviour: str = field(default="refused")
+
+
+def _predict(ctx: Ctx, *inputs: Path | str, extra: tuple[str, ...] = (), ckpt: Path | None = None) -> list[str]:
+    return ["predict", "--checkpoint", str(ckpt or ctx.run), *map(str, inputs), "--out", str(ctx.tmp / "out"), *extra]
+
+
+def _evaluate(ctx: Ctx, spec: str, extra: tuple[str, ...] = ()) -> list[str]:
+    # --height/--width given: the data is opened (and refused) before the model is loaded
+    return ["evaluate", "--checkpoint", str(ctx.run), "--data", spec, "--json", str(ctx.tmp / "out.json"),
+            "--no-progress", *SIZE, *extra]
+
+
+def _train_config(ctx: Ctx, text: str | None, extra: tuple[str, ...] = ()) -> list[str]:
+    argv = ["train", "--out", str(ctx.tmp / "out"), "--max-steps", "1", "--no-eval", *SMALL, *extra]
+    if text is not None:
+        cfg = ctx.tmp / "cfg.yaml"
+        cfg.write_text(text)
+        argv[1:1] = ["--config", str(cfg)]
+    return argv
+
+
+# --- images
+def _img(name: str, save: Callable[[Path], None]) -> Callable[[Ctx], list[str]]:
+    def build(ctx: Ctx) -> list[str]:
+        p = ctx.tmp / name
+        save(p)
+        return _predict(ctx, p)
+    return build
+
+
+def _truncated_png(p: Path) -> None:
+    Image.fromarray(_texture(1)).save(p)
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+
+
+def _predicted(stem: str, shape: tuple[int, int]) -> Callable[[Ctx], None]:
+    def check(ctx: Ctx) -> None:
+        depth = np.load(ctx.tmp / "out" / f"{stem}_depth.npy")
+        assert depth.shape == shape and np.isfinite(depth).all() and (depth > 0).all()
+        assert (ctx.tmp / "out" / f"{stem}_depth.png").is_file()
+    return check
+
+
+def _folder_one_bad(ctx: Ctx) -> list[str]:
+    d = ctx.tmp / "imgs"
+    d.mkdir()
+    Image.fromarray(_texture(3)).save(d / "a.png")
+    (d / "b.png").write_bytes(b"")
+    Image.fromarray(_texture(4)).save(d / "c.jpg")
+    return _predict(ctx, d)
+
+
+def _folder_all_bad(ctx: Ctx) -> list[str]:
+    d = ctx.tmp / "imgs"
+    d.mkdir()
+    (d / "a.png").write_bytes(b"GIF89a nonsense")
+    _truncated_png(d / "b.png")
+    return _predict(ctx, d)
+
+
+def _check_folder_one_bad(ctx: Ctx) -> None:
+    written = sorted(p.name for p in (ctx.tmp / "out" / "imgs").glob("*_depth.npy"))
+    assert written == ["a_depth.npy", "c_depth.npy"]
+
+
+IMAGE_CASES = [
+    Case("img-truncated-png", "image", _img("trunc.png", _truncated_png), 2, ("trunc.png", "cannot decode image")),
+    Case("img-zero-bytes", "image", _img("empty.png", lambda p: p.write_bytes(b"")), 2, ("empty.png", "0 bytes")),
+    Case("img-jpeg-named-png", "image",
+         _img("isjpeg.png", lambda p: Image.fromarray(_texture(2)).save(p, format="JPEG")), 0,
+         check=_predicted("isjpeg", (H, W)), behaviour="converted (format from content)"),
+    Case("img-text-named-jpg", "image", _img("notes.jpg", lambda p: p.write_text("hello, not a JPEG\n")), 2,
+         ("notes.jpg", "cannot decode image")),
+    Case("img-grayscale", "image", _img("gray.png", lambda p: Image.fromarray(_texture(2)).convert("L").save(p)), 0,
+         check=_predicted("gray", (H, W)), behaviour="converted"),
+    Case("img-rgba", "image", _img("rgba.png", lambda p: Image.fromarray(_texture(2)).convert("RGBA").save(p)), 0,
+         check=_predicted("rgba", (H, W)), behaviour="converted (alpha dropped)"),
+    Case("img-16bit", "image",
+         _img("g16.png", lambda p: Image.fromarray((_texture(2)[..., 0].astype(np.uint16) * 257)).save(p)), 0,
+         check=_predicted("g16", (H, W)), behaviour="converted"),
+    Case("img-palette", "image", _img("pal.png", lambda p: Image.fromarray(_texture(2)).convert("P").save(p)), 0,
+         check=_predicted("pal", (H, W)), behaviour="converted"),
+    Case("img-huge-6000x4000", "image", _img("huge.png", lambda p: Image.new("L", (6000, 4000)).save(p)), 2,
+         ("huge.png", "6000x4000", "MP limit")),
+    Case("img-tiny-2x2", "image", _img("tiny.png", lambda p: Image.new("RGB", (2, 2)).save(p)), 2,
+         ("tiny.png", "too small")),
+    Case("img-missing", "image", lambda c: _predict(c, c.tmp / "nothere.png"), 2, ("nothere.png", "not found")),
+    Case("img-folder-one-unreadable", "image", _folder_one_bad, 0, ("skipped 1 unreadable",),
+         check=_check_folder_one_bad, behaviour="skipped with a counted warning"),
+    Case("img-folder-all-unreadable", "image", _folder_all_bad, 2, ("no readable image", "2 skipped")),
+]
+
+
+# --- depth ground truth
+def _depth_png(frame: int, arr: np.ndarray, mode: str | None = None) -> Callable[[Ctx], list[str]]:
+    def build(ctx: Ctx) -> list[str]:
+        root = ctx.data_copy()
+        img = Image.fromarray(arr) if mode is None else Image.fromarray(arr).convert(mode)
+        img.save(root / "s0" / "depth" / f"{frame:06d}.png")
+        return _evaluate(ctx, f"folder:{root}")
+    return build
+
+
+def _all_zero_depth(ctx: Ctx) -> list[str]:
+    root = ctx.data_copy()
+    for f in (1, 2):
+        Image.fromarray(np.zeros((H, W), np.uint16)).save(root / "s0" / "depth" / f"{f:06d}.png")
+    return _evaluate(ctx, f"folder:{root}")
+
+
+def _check_skipped_one(ctx: Ctx) -> None:
+    result = json.loads((ctx.tmp / "out.json").read_text())
+    assert result["skipped"] == 1 and result["count"] == 1
+    assert result["skipped_images"][0]["name"] == "s0/000002"
+
+
+def _robotcar_bad_values(ctx: Ctx) -> list[str]:
+    root = make_robotcar(ctx.tmp / "rc")
+    path = root / RC_SCENE / "depth" / f"{rc_ts(RC_TEST[0])}_depth.npy"
+    gt = np.load(path)
+    gt[0::4] = np.nan
+    gt[1::4] = np.inf
+    gt[2::4] = -3.0
+    np.save(path, gt)
+    return _evaluate(ctx, f"robotcar:{root}")
+
+
+def _check_finite_metrics(ctx: Ctx) -> None:
+    result = json.loads((ctx.tmp / "out.json").read_text())
+    assert result["count"] == len(RC_TEST)
+    assert all(v is not None and np.isfinite(v) for v in result["mean"].values())
+
+
+DEPTH_CASES = [
+    Case("depth-one-map-all-zero", "depth", _depth_png(2, np.zeros((H, W), np.uint16)), 0,
+         check=_check_skipped_one, behaviour="skipped (no ground truth), counted in the result"),
+    Case("depth-every-map-all-zero", "depth", _all_zero_depth, 2, ("no ground-truth depth",)),
+    Case("depth-wrong-size", "depth", _depth_png(1, np.full((H // 2, W), 1000, np.uint16)), 2,
+         ("000001.png", "differs from its image")),
+    Case("depth-8bit-png", "depth", _depth_png(1, np.full((H, W), 40, np.uint8)), 2,
+         ("000001.png", "must be 16-bit")),
+    Case("depth-nan-inf-negative-npy", "depth", _robotcar_bad_values, 0, check=_check_finite_metrics,
+         behaviour="converted (NaN/Inf/negative = no ground truth)"),
+]
+
+
+# --- split files
+def _split(text: str, split: str = "test", spec_extra: str = "") -> Callable[[Ctx], list[str]]:
+    def build(ctx: Ctx) -> list[str]:
+        root = ctx.data_copy()
+        (root / f"{split}.txt").write_text(text)
+        return _evaluate(ctx, f"folder:{root}{spec_extra}")
+    return build
+
+
+def _train_only_ends(ctx: Ctx) -> list[str]:
+    root = ctx.data_copy()
+    (root / "train.txt").write_text("s0 0\ns0 3\n")
+    return ["train", "--data", f"folder:{root}", "--out", str(ctx.tmp / "out"), "--max-steps", "1", "--no-eval", *SMALL]
+
+
+SPLIT_CASES = [
+    Case("split-missing-frame", "split", _split("s0 1\ns0 9\n"), 2, ("test.txt", "line 2", "000009.png", "does not exist")),
+    Case("split-bad-line", "split", _split("s0 1\ns0 two\n"), 2, ("test.txt:2", "expected '<sequence> <frame>'")),
+    Case("split-empty", "split", _split("# nothing here\n"), 2, ("test.txt", "lists no frames")),
+    Case("split-file-missing", "split", lambda c: _evaluate(c, f"folder:{c.data_copy()}", ("--split", "val")), 2,
+         ("val.txt", "split file not found")),
+    Case("split-no-neighbours-anywhere", "split", _train_only_ends, 2, ("train.txt", "no usable frames")),
+]
+
+
+# --- intrinsics
+def _calib(text: str | None) -> Callable[[Ctx], list[str]]:
+    def build(ctx: Ctx) -> list[str]:
+        root = ctx.data_copy()
+        if text is None:
+            (root / "calib.json").unlink()
+        else:
+            (root / "calib.json").write_text(text)
+        return _evaluate(ctx, f"folder:{root}")
+    return build
+
+
+def _robotcar_zero_focal(ctx: Ctx) -> list[str]:
+    root = make_robotcar(ctx.tmp / "rc")
+    np.save(root / RC_SCENE / "intrinsic.npy", np.array([[0.0, 0, 80], [0, 0.0, 60], [0, 0, 1]]))
+    return _evaluate(ctx, f"robotcar:{root}")
+
+
+INTRINSICS_CASES = [
+    Case("calib-missing", "intrinsics", _calib(None), 2, ("calib.json", "not found")),
+    Case("calib-zero-focal", "intrinsics", _calib('{"fx": 0, "fy": 0, "cx": 48, "cy": 24}'), 2,
+         ("calib.json", "focal lengths must be positive")),
+    Case("calib-missing-key", "intrinsics", _calib('{"fx": 80, "fy": 80, "cx": 48}'), 2, ("calib.json", "'cy'")),
+    Case("calib-not-json", "intrinsics", _calib("fx=80 fy=80"), 2, ("calib.json", "not valid JSON")),
+    Case("robotcar-intrinsics-zero-focal", "intrinsics", _robotcar_zero_focal, 2,
+         ("intrinsic.npy", "positive finite focal")),
+    Case("predict-intrinsics-zero-focal", "intrinsics",
+         lambda c: _predict(c, c.good_png(), extra=("--ply", "--intrinsics", "0,0,48,24")), 2,
+         ("--intrinsics", "'0,0,48,24'", "positive")),
+    Case("predict-intrinsics-malformed", "intrinsics",
+         lambda c: _predict(c, c.good_png(), extra=("--ply", "--intrinsics", "80,80")), 2,
+         ("--intrinsics", "'80,80'", "four numbers")),
+]
+
+
+# --- configs
+CONFIG_CASES = [
+    Case("config-unknown-key", "config", lambda c: _train_config(c, "model:\n  foo: 1\n"), 2,
+         ("cfg.yaml", "unknown key 'foo'")),
+    Case("config-unknown-section", "config", lambda c: _train_config(c, "optim:\n  lr: 1\n"), 2,
+         ("cfg.yaml", "unknown section 'optim'")),
+    Case("config-wrong-type", "config", lambda c: _train_config(c, "data:\n  height: big\n"), 2,
+         ("data.height", "expected an integer", "'big'")),
+    Case("config-yaml-syntax-error", "config", lambda c: _train_config(c, "model: [unclosed\n"), 2,
+         ("cfg.yaml", "not valid YAML")),
+    Case("config-not-a-mapping", "config", lambda c: _train_config(c, "- 1\n- 2\n"), 2,
+         ("cfg.yaml", "expected a mapping")),
+    Case("config-file-missing", "config", lambda c: _train_config(c, None, ("--config", str(c.tmp / "no.yaml"))), 2,
+         ("no.yaml", "config file not found")),
+    Case("config-unknown-preset", "config", lambda c: _train_config(c, None, ("--preset", "huge")), 2,
+         ("unknown preset 'huge'",)),
+    Case("override-wrong-type", "config", lambda c: _train_config(c, None, ("loss.rca=lots",)), 2,
+         ("loss.rca", "expected a number")),
+    Case("override-malformed", "config", lambda c: _train_config(c, None, ("rca=1",)), 2,
+         ("'rca=1'", "section.key=value")),
+    Case("config-negative-size", "config", lambda c: _train_config(c, None, ("data.height=-64",)), 2,
+         ("data.height=-64", "must be positive")),
+]
+
+
+# --- checkpoints
+def _ckpt(name: str, write: Callable[[Ctx, Path], None]) -> Callable[[Ctx], list[str]]:
+    def build(ctx: Ctx) -> list[str]:
+        p = ctx.tmp / name
+        write(ctx, p)
+        return _predict(ctx, ctx.good_png(), ckpt=p)
+    return build
+
+
+def _truncate(src: Path, dst: Path) -> None:
+    data = src.read_bytes()
+    dst.write_bytes(data[: len(data) // 2])
+
+
+def _other_preset(ctx: Ctx, p: Path) -> None:
+    """Tiny weights under a config that says vitb32: a file from a different preset."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    from physdepth.checkpoint import CONFIG_KEY
+    src = ctx.run / "model.safetensors"
+    with safe_open(str(src), framework="pt") as f:
+        meta = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    cfg = json.loads(meta[CONFIG_KEY])
+    cfg["model"]["preset"] = "vitb32"
+    for k in ("encoder", "neck_dim", "ppm_encoder", "decoder_channels"):
+        cfg["model"].pop(k, None)
+    meta[CONFIG_KEY] = json.dumps(cfg)
+    save_file(tensors, str(p), metadata=meta)
+
+
+def _foreign_safetensors(ctx: Ctx, p: Path) -> None:
+    from safetensors.torch import save_file
+    save_file({"weight": torch.zeros(3, 3)}, str(p))
+
+
+class Payload:
+    """Unpickling this calls os.system: a model file that runs code."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _payload(ctx: Ctx, p: Path) -> None:
+    torch.save({"hyper_parameters": {"physdepth_config": {}}, "state_dict": {}, "x": Payload(ctx.tmp / "MARKER")}, p)
+
+
+def _check_no_marker(ctx: Ctx) -> None:
+    assert not (ctx.tmp / "MARKER").exists()
+
+
+def _empty_run_dir(ctx: Ctx) -> list[str]:
+    d = ctx.tmp / "emptyrun"
+    d.mkdir()
+    return _predict(ctx, ctx.good_png(), ckpt=d)
+
+
+CHECKPOINT_CASES = [
+    Case("ckpt-another-programs-torch-file", "checkpoint",
+         _ckpt("resnet.pth", lambda c, p: torch.save(torch.nn.Linear(4, 2).state_dict(), p)), 2,
+         ("resnet.pth", "not a PhysDepth checkpoint")),
+    Case("ckpt-truncated", "checkpoint", _ckpt("cut.ckpt", lambda c, p: _truncate(c.run / "checkpoints" / "last.ckpt", p)),
+         2, ("cut.ckpt", "not a readable checkpoint")),
+    Case("ckpt-random-bytes", "checkpoint", _ckpt("noise.ckpt", lambda c, p: p.write_bytes(os.urandom(4096))), 2,
+         ("noise.ckpt", "not a readable checkpoint")),
+    Case("ckpt-zero-bytes", "checkpoint", _ckpt("zero.ckpt", lambda c, p: p.write_bytes(b"")), 2,
+         ("zero.ckpt", "not a readable checkpoint")),
+    Case("ckpt-code-payload", "checkpoint", _ckpt("evil.ckpt", _payload), 2,
+         ("evil.ckpt", "refused: loading it would run code", "system"), check=_check_no_marker),
+    Case("safetensors-truncated", "checkpoint",
+         _ckpt("cut.safetensors", lambda c, p: _truncate(c.run / "model.safetensors", p)), 2,
+         ("cut.safetensors", "not a readable safetensors")),
+    Case("safetensors-random-bytes", "checkpoint",
+         _ckpt("noise.safetensors", lambda c, p: p.write_bytes(os.urandom(4096))), 2,
+         ("noise.safetensors", "not a readable safetensors")),
+    Case("safetensors-another-program", "checkpoint", _ckpt("other.safetensors", _foreign_safetensors), 2,
+         ("other.safetensors", "not a PhysDepth weights file")),
+    Case("safetensors-different-preset", "checkpoint", _ckpt("vitb32.safetensors", _other_preset), 2,
+         ("vitb32.safetensors", "do not match preset 'vitb32'")),
+    Case("ckpt-run-dir-without-weights", "checkpoint", _empty_run_dir, 2, ("emptyrun", "neither model.safetensors")),
+    Case("ckpt-missing", "checkpoint", lambda c: _predict(c, c.good_png(), ckpt=c.tmp / "gone.ckpt"), 2,
+         ("gone.ckpt", "checkpoint not found")),
+]
+
+CORPUS = IMAGE_CASES + DEPTH_CASES + SPLIT_CASES + INTRINSICS_CASES + CONFIG_CASES + CHECKPOINT_CASES
+
+
+def _files_under(path: Path) -> list[Path]:
+    if path.is_file():
+        return [path]
+    return [p for p in path.rglob("*") if p.is_file()] if path.is_dir() else []
+
+
+def _no_model_outputs(path: Path) -> list[Path]:
+    """Files a refused command must not leave: any output, except a training run's config and
+    logs (written before the data is opened inside Lightning's fit)."""
+    return [p for p in _files_under(path)
+            if p.suffix in (".ckpt", ".safetensors", ".npy", ".png", ".ply", ".json")]
+
+
+@pytest.mark.parametrize("case", CORPUS, ids=[c.id for c in CORPUS])
+def test_bad_input(case: Case, run_dir, folder_data, tmp_path, capsys):
+    ctx = Ctx(tmp_path, run_dir, folder_data)
+    argv = case.build(ctx)
+    capsys.readouterr()
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    assert "Traceback" not in out + err
+    assert rc == case.expect, f"{case.id}: exit {rc}\nstdout: {out}\nstderr: {err}"
+    target = tmp_path / ("out.json" if argv[0] == "evaluate" else "out")
+    if rc == 2:
+        errors = [line for line in err.splitlines() if line.startswith(f"physdepth {argv[0]}: error:")]
+        assert len(errors) == 1, err
+        for needle in case.needles:
+            assert needle in errors[0], f"{needle!r} not in {errors[0]!r}"
+        leftovers = (_no_model_outputs(target) if argv[0] == "train" else _files_under(target))
+        assert not leftovers, f"refusal left files behind: {leftovers}"
+    else:
+        for needle in case.needles:
+            assert needle in out, f"{needle!r} not in stdout {out!r}"
+    if case.check is not None:
+        case.check(ctx)
+
+
+def test_corpus_size_and_coverage():
+    """The corpus has at least 25 distinct cases and covers every category of the issue."""
+    assert len({c.id for c in CORPUS}) == len(CORPUS) >= 25
+    assert {c.category for c in CORPUS} == {"image", "depth", "split", "intrinsics", "config", "checkpoint"}
+    assert sum(c.expect == 0 for c in CORPUS) >= 5 and sum(c.expect == 2 for c in CORPUS) >= 20
+
+
+# ----------------------------------------------------------------------------- Python API
+@pytest.mark.parametrize("values, expected", [
+    ([[np.nan, 2.0], [np.inf, -1.0]], [[0.0, 2.0], [0.0, 0.0]]),
+    ([[-np.inf, 0.0], [5.0, 1e-3]], [[0.0, 0.0], [5.0, 1e-3]]),
+])
+def test_clean_depth_turns_invalid_values_into_no_ground_truth(values, expected):
+    out = clean_depth(np.array(values, dtype=np.float64), "gt.npy")
+    assert out.dtype == np.float32 and np.isfinite(out).all()
+    np.testing.assert_allclose(out, np.array(expected, dtype=np.float32))
+
+
+def test_clean_depth_refuses_wrong_rank():
+    from physdepth.errors import DataError
+    with pytest.raises(DataError, match="gt.npy: ground truth depth must be 2-D"):
+        clean_depth(np.zeros((2, 3, 4)), "gt.npy")
