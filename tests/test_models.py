@@ -205,7 +205,7 @@ def test_pose_pairs_are_independent() -> None:
     net = PoseNet()
     tgt, srcs = _images(1, 64, 96), _images(2, 64, 96, seed=5).unsqueeze(0)
     both = net(tgt, srcs)
-    first = net(tgt, srcs[:, :1])
+    first = net(tgt, srcs[:, :1], earlier=[True])   # the t-1 source alone
     torch.testing.assert_close(both[1][:, :1], first[1])
 
 
@@ -269,3 +269,20 @@ def test_local_vit_weights_load(tmp_path) -> None:
     save_file({"nonsense": torch.zeros(2)}, str(bad))
     with pytest.raises(UserError, match="bad.safetensors"):
         ViTEncoder("vit_tiny_patch16_224", weights=str(bad))
+
+
+def test_pose_of_an_earlier_source_is_the_inverse_of_the_forward_estimate():
+    """Pairs go in temporal order: for the t-1 source the net sees (t-1, t) and the result is
+    inverted, so swapping the roles of the frames inverts the motion exactly."""
+    import torch
+
+    from physdepth.geometry import pose_vec_to_matrix
+    from physdepth.models.pose import PoseNet
+    torch.manual_seed(0)
+    net = PoseNet("R")
+    a, b = torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)
+    ax_f, tr_f = net(a, b[:, None], earlier=[False])      # a -> b, fed as (a, b)
+    ax_i, tr_i = net(b, a[:, None], earlier=[True])       # b -> a, fed as (a, b) and inverted
+    T_f = pose_vec_to_matrix(ax_f[:, 0], tr_f[:, 0])
+    T_i = pose_vec_to_matrix(ax_i[:, 0], tr_i[:, 0])
+    assert torch.allclose(T_f @ T_i, torch.eye(4).expand(1, 4, 4), atol=1e-6)

@@ -16,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML config (sections model, loss, data, train)")
     p.add_argument("--preset", help="model preset: tiny (default), vitb32, vitb16, convnext-t, midas")
     p.add_argument("--data", help="synth:night (default) | synth:fog | folder:DIR | kitti:DIR | robotcar:DIR | nuscenes:DIR")
-    p.add_argument("--max-steps", type=int, help="optimizer steps (default 1500)")
+    p.add_argument("--max-steps", type=int, help="optimizer steps (default 1000)")
     p.add_argument("--out", default="runs/physdepth", help="run directory (default runs/physdepth)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.ckpt")
     p.add_argument("--batch-size", type=int)

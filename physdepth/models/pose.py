@@ -43,17 +43,38 @@ class PoseNet(nn.Module):
         layers.append(nn.Conv2d(cin, 6, 1))
         self.net = nn.Sequential(*layers)
 
-    def forward(self, target: torch.Tensor,
-                sources: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, target: torch.Tensor, sources: torch.Tensor,
+                earlier: list[bool] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """target (B,3,H,W), sources (B,S,3,H,W), RGB in [0,1] ->
-        (axisangle (B,S,3), translation (B,S,3)), motion target -> each source."""
+        (axisangle (B,S,3), translation (B,S,3)), motion target -> each source.
+
+        As in Monodepth2, every pair is fed in temporal order (earlier frame first), so the
+        network always estimates forward motion; for a source that precedes the target the
+        estimate (source -> target) is inverted. `earlier[s]` says whether source s precedes
+        the target; by default, with the library's [t-1, t+1] sources, the first one does."""
         if target.dim() != 4 or sources.dim() != 5 or sources.shape[0] != target.shape[0] \
                 or sources.shape[2:] != target.shape[1:]:
             raise UserError(f"pose: expected target (B,3,H,W) and sources (B,S,3,H,W), got "
                             f"{tuple(target.shape)} and {tuple(sources.shape)}")
         b, s = sources.shape[:2]
+        if earlier is None:
+            earlier = [True, False] if s == 2 else [False] * s
+        flip = torch.tensor(earlier, dtype=torch.bool, device=target.device).view(1, s, 1, 1, 1)
         tgt = target[:, self.index].unsqueeze(1).expand(b, s, -1, -1, -1)
-        pairs = torch.cat([tgt, sources[:, :, self.index]], 2).flatten(0, 1)
+        src = sources[:, :, self.index]
+        first, second = torch.where(flip, src, tgt), torch.where(flip, tgt, src)
+        pairs = torch.cat([first, second], 2).flatten(0, 1)
         out = self.net((pairs - 0.45) / 0.225).mean((2, 3)) * OUTPUT_SCALE
-        out = out.view(b, s, 6)
-        return out[..., :3], out[..., 3:]
+        axisangle, translation = out.view(b, s, 6).split(3, dim=-1)
+        inv_axis, inv_trans = invert_pose(axisangle, translation)
+        f = flip.view(1, s, 1)
+        return torch.where(f, inv_axis, axisangle), torch.where(f, inv_trans, translation)
+
+
+def invert_pose(axisangle: torch.Tensor, translation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inverse rigid motion in the same parameters: R' = R^T (axis-angle −ω), t' = −R^T t."""
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+    shape = axisangle.shape
+    rot = axis_angle_to_rotation_matrix(axisangle.reshape(-1, 3)).view(*shape[:-1], 3, 3)
+    inv_t = -(rot.transpose(-1, -2) @ translation.unsqueeze(-1)).squeeze(-1)
+    return -axisangle, inv_t
