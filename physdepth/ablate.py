@@ -85,10 +85,22 @@ class Budget:
     extra: tuple[str, ...] = field(default_factory=tuple)
 
 
+# The rows a 2-core CPU can afford in one session: the main comparison on every condition,
+# Model B, one row each of the channel and attenuation-form tables, and the plug-in.
+CORE = ("night:main:base", "night:main:+PPM", "night:main:+PPM+RCA (PhysDepth)",
+        "fog:main:base", "fog:main:+PPM+RCA (PhysDepth)", "day:main:base",
+        "day:main:+PPM+RCA (PhysDepth)", "night:blds:Model B (augment-only)",
+        "night:channel:PPM input G", "night:attenuation:quadratic",
+        "night:plugin:ResNet-18 host alone", "night:plugin:ResNet-18 + plug-in (fusion)",
+        "night:plugin:ResNet-18 + plug-in (refine)")
+
+
 def select(rows: str) -> list[Row]:
-    """`all`, or a comma list of table names / conditions (e.g. `main,channel` or `night`)."""
+    """`all`, `core` (CORE), or a comma list of table names / conditions (e.g. `main,channel`)."""
     if rows == "all":
         return list(ROWS)
+    if rows == "core":
+        return [r for r in ROWS if r.key in CORE]
     wanted = set(rows.split(","))
     known = {r.table for r in ROWS} | {r.condition for r in ROWS}
     unknown = wanted - known

@@ -83,7 +83,7 @@ class TrainConfig:
     """The training engine (Lightning) settings."""
 
     lr: float = 2e-4
-    max_steps: int = 1000
+    max_steps: int = 600
     seed: int = 0
     checkpoint_every: int = 100
     log_every: int = 10

@@ -16,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML config (sections model, loss, data, train)")
     p.add_argument("--preset", help="model preset: tiny (default), vitb32, vitb16, convnext-t, midas")
     p.add_argument("--data", help="synth:night (default) | synth:fog | folder:DIR | kitti:DIR | robotcar:DIR | nuscenes:DIR")
-    p.add_argument("--max-steps", type=int, help="optimizer steps (default 1000)")
+    p.add_argument("--max-steps", type=int, help="optimizer steps (default 600)")
     p.add_argument("--out", default="runs/physdepth", help="run directory (default runs/physdepth)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.ckpt")
     p.add_argument("--batch-size", type=int)
@@ -83,7 +83,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"physdepth train: preset {cfg.model.preset}, data {cfg.data.spec}, "
           f"{cfg.data.width}x{cfg.data.height}, batch {cfg.data.batch_size}, {cfg.train.max_steps} steps "
           f"→ {run_dir}")
-    weights = fit(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
+    from ..train import NonFiniteLossError
+    try:
+        weights = fit(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
+    except NonFiniteLossError as exc:
+        raise UserError(f"{exc} (resume with --resume from {run_dir / 'checkpoints' / 'last.ckpt'})") from None
     import lightning.fabric.utilities.rank_zero as rz
     if getattr(rz.rank_zero_only, "rank", 0) != 0:
         return 0
