@@ -99,5 +99,9 @@ def default_protocol(spec: str) -> dict[str, Any]:
         proto: dict[str, Any] = dict(min_depth=1e-3, max_depth=80.0, crop=None, median_scaling=True)
     else:
         proto = dict(getattr(_reader(parsed.kind), "EVAL_PROTOCOL", {}))
+    # A depth cap chosen in the spec (e.g. robotcar:DIR,max_depth=40) is the evaluation cap too.
+    for key in ("max_depth", "min_depth"):
+        if key in parsed.option_dict:
+            proto[key] = float(parsed.option_dict[key])
     proto["dataset"] = spec
     return proto

@@ -1,0 +1,28 @@
+"""The tiny model, trained a few dozen steps on one synthetic sample, lowers its photometric loss
+substantially: model, pose, warping and losses are wired so that gradients improve the fit."""
+import torch
+
+from physdepth.config import LossConfig
+from physdepth.data.synthetic import SyntheticDataset
+from physdepth.losses.objective import compute_losses
+from physdepth.models import create_model
+
+
+def test_tiny_overfits_one_sample():
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    batch = torch.utils.data.default_collate([SyntheticDataset("day", "train", 1, 64, 128)[0]])
+    model = create_model("tiny")
+    cfg = LossConfig()
+    opt = torch.optim.Adam(model.parameters(), lr=5e-4)
+    history = []
+    for _ in range(40):
+        out = model(batch["image"])
+        axisangle, translation = model.pose(batch["image"], batch["sources"])
+        result = compute_losses(batch, out, axisangle, translation, cfg)
+        opt.zero_grad()
+        result["loss"].backward()
+        opt.step()
+        history.append(float(result["terms"]["photometric"]))
+    first, last = sum(history[:3]) / 3, sum(history[-3:]) / 3
+    assert last < 0.7 * first, history
