@@ -22,7 +22,7 @@ from torch import nn
 
 from .config import Config, ConfigError, config_from_dict
 from .errors import UserError
-from .inference import _as_batch
+from .inference import PredictorBase, run_at_size
 
 log = logging.getLogger(__name__)
 
@@ -270,7 +270,7 @@ class _SessionRunner:
         return torch.from_numpy(np.concatenate(outs)[:n])
 
 
-class OnnxPredictor:
+class OnnxPredictor(PredictorBase):
     """An exported PhysDepth model run with ONNX Runtime, with the Predictor interface.
 
     ``predictor(images (B,3,H,W) in [0,1]) -> depth (B,1,H,W)`` metres (torch, CPU);
@@ -302,19 +302,4 @@ class OnnxPredictor:
         self.device = "cpu"
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
-        images = images.to("cpu", torch.float32)
-        size = tuple(images.shape[-2:])
-        if size != self.input_size:
-            # Same resize as physdepth.inference.Predictor (antialiased down, bilinear back).
-            images = F.interpolate(images, size=self.input_size, mode="bilinear",
-                                   align_corners=False, antialias=True)
-        depth = self.runner(images)
-        if size != self.input_size:
-            depth = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
-        return depth.float()
-
-    def predict(self, image) -> np.ndarray:
-        """Depth in metres (H, W) float32 for one image (numpy, PIL or tensor); a batch gives (B, H, W)."""
-        batch, single = _as_batch(image)
-        depth = self(batch)[:, 0].numpy()
-        return depth[0] if single else depth
+        return run_at_size(self.runner, images.to("cpu", torch.float32), self.input_size).float()

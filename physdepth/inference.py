@@ -40,7 +40,35 @@ def _as_batch(image) -> tuple[torch.Tensor, bool]:
     return image.float().clamp(0, 1), single
 
 
-class Predictor:
+def run_at_size(run, images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Run `run` (images at `size` → depth) on images of any size: the images are resized to
+    `size` (antialiased) and the depth back to the images' own size (bilinear)."""
+    own = tuple(images.shape[-2:])
+    if own != tuple(size):
+        images = F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=True)
+    depth = run(images)
+    if own != tuple(size):
+        depth = F.interpolate(depth, size=own, mode="bilinear", align_corners=False)
+    return depth
+
+
+class PredictorBase:
+    """What every predictor offers: `__call__` on batches, `predict` on one image, `name`,
+    `input_size` (H, W) and `metric`."""
+
+    input_size: tuple[int, int]
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def predict(self, image) -> np.ndarray:
+        """Depth in metres (H, W) float32 for one image (numpy, PIL or tensor); a batch gives (B, H, W)."""
+        batch, single = _as_batch(image)
+        depth = self(batch)[:, 0].numpy()
+        return depth[0] if single else depth
+
+
+class Predictor(PredictorBase):
     """A trained PhysDepth model ready for inference.
 
     Inputs of any size are resized to the training size (`input_size`) and the depth is resized
@@ -60,20 +88,7 @@ class Predictor:
     @torch.inference_mode()
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         images = images.to(self.device, torch.float32)
-        size = images.shape[-2:]
-        if tuple(size) != self.input_size:
-            images = F.interpolate(images, size=self.input_size, mode="bilinear", align_corners=False,
-                                   antialias=True)
-        depth = self.model(images).depth
-        if tuple(size) != self.input_size:
-            depth = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
-        return depth.float().cpu()
-
-    def predict(self, image) -> np.ndarray:
-        """Depth in metres (H, W) float32 for one image (numpy, PIL or tensor); a batch gives (B, H, W)."""
-        batch, single = _as_batch(image)
-        depth = self(batch)[:, 0].numpy()
-        return depth[0] if single else depth
+        return run_at_size(lambda x: self.model(x).depth, images, self.input_size).float().cpu()
 
     def full_output(self, image):
         """The model's whole typed output (depth, scales, PPM maps) at the training size."""
