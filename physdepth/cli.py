@@ -1,4 +1,4 @@
-"""`physdepth train | evaluate | predict | study | synth | export`.
+"""`physdepth train | evaluate | predict | study | synth | export | ablate`: monocular depth for night, rain and fog.
 
 Each subcommand lives in physdepth/commands/<name>.py with `add_arguments(parser)` and
 `run(args) -> int`. User errors print one line and exit with code 2, without a traceback.
