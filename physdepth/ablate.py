@@ -62,12 +62,6 @@ def _rows() -> list[Row]:
 
 
 ROWS = _rows()
-# Rows that are the same run as another row (Model A = base, Model C = PhysDepth; the channel,
-# form, f(R), mu/lambda and g tables' reference row is PhysDepth with R, exp, f(R), pixel, 1.3938).
-ALIASES = {("blds", "Model A (baseline)"): ("main", "base"),
-           ("blds", "Model C (PhysDepth)"): ("main", "+PPM+RCA (PhysDepth)")}
-
-
 @dataclass
 class Budget:
     """The equal training budget of every row."""

@@ -29,18 +29,6 @@ class NonFiniteLossError(RuntimeError):
     """Too many non-finite losses in a row: training stopped before weights were corrupted."""
 
 
-class _RunSampler(ResumableSampler):
-    """ResumableSampler whose length is the whole run's, also when it starts part-way.
-
-    Lightning restores the epoch's batch index on resume and ends the epoch at len(dataloader);
-    with the length of only the remaining samples it would end the epoch early and start the
-    data over. With the full length the resumed epoch ends exactly where the uninterrupted one does.
-    """
-
-    def __len__(self) -> int:
-        return len(range(self.rank, self.total, self.world))
-
-
 class PhysDepthModule(L.LightningModule):
     """Self-supervised training of PhysDepth: photometric + RCA + velocity + smoothness."""
 
@@ -152,7 +140,7 @@ class PhysDepthModule(L.LightningModule):
         dataset = self._dataset("train", True, d.train_samples)
         world = self.trainer.world_size
         total = t.max_steps * d.batch_size * world
-        sampler = _RunSampler(len(dataset), total, seed=t.seed, rank=self.trainer.global_rank,
+        sampler = ResumableSampler(len(dataset), total, seed=t.seed, rank=self.trainer.global_rank,
                                    world=world, start=self.resume_step * d.batch_size * world)
         return torch.utils.data.DataLoader(
             dataset, batch_size=d.batch_size, sampler=sampler, num_workers=d.num_workers,

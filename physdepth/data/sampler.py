@@ -38,4 +38,7 @@ class ResumableSampler(torch.utils.data.Sampler[int]):
             yield int(self._permutation(pass_index)[slot])
 
     def __len__(self) -> int:
-        return max(0, len(range(self.start + self.rank, self.total, self.world)))
+        # The whole run's length, also when resuming part-way: Lightning restores the epoch's
+        # batch index and ends the epoch at len(dataloader), so a length of only the remaining
+        # samples would end the resumed epoch early and start the data over.
+        return len(range(self.rank, self.total, self.world))
