@@ -39,13 +39,21 @@ class Row:
 
 
 def _rows() -> list[Row]:
+    # Ordered by what the issue's claims rest on, so an interrupted run has the key rows first.
     r: list[Row] = []
     add = lambda table, label, ov, cond="night": r.append(Row(table, label, tuple(ov), cond))  # noqa: E731
-    for cond in ("night", "fog", "day"):
+    for cond in ("night", "fog"):
         add("main", "base", BASE, cond)
         add("main", "+PPM", ["model.use_ppm=true", "loss.rca=0"], cond)
         add("main", "+PPM+RCA (PhysDepth)", PHYSDEPTH, cond)
-    for ch in ("G", "B", "RG", "RGB"):
+    # Day: only the two ends, so a regression of the physical parts in clear air would show.
+    add("main", "base", BASE, "day")
+    add("main", "+PPM+RCA (PhysDepth)", PHYSDEPTH, "day")
+    add("blds", "Model B (augment-only)", [*BASE, "data.augment_attenuation=true"])
+    add("plugin", "ResNet-18 host alone", ["model.host=resnet18", *BASE])
+    add("plugin", "ResNet-18 + plug-in (fusion)", ["model.host=resnet18", "model.plugin_mode=fusion", *PHYSDEPTH])
+    add("plugin", "ResNet-18 + plug-in (refine)", ["model.host=resnet18", "model.plugin_mode=refine", *PHYSDEPTH])
+    for ch in ("G", "B", "RGB"):
         add("channel", f"PPM input {ch}", [*PHYSDEPTH, f"model.ppm_channels={ch}"])
     for form in ("linear", "quadratic"):
         add("attenuation", form, [*PHYSDEPTH, f"loss.rca_form={form}"])
@@ -54,10 +62,6 @@ def _rows() -> list[Row]:
     add("mu_lambda", "fixed mu, lambda", [*PHYSDEPTH, "model.mu_lambda=fixed"])
     for g in (1.0, 2.0):
         add("g", f"g={g}", [*PHYSDEPTH, f"loss.g={g}"])
-    add("blds", "Model B (augment-only)", [*BASE, "data.augment_attenuation=true"])
-    add("plugin", "ResNet-18 host alone", ["model.host=resnet18", *BASE])
-    add("plugin", "ResNet-18 + plug-in (fusion)", ["model.host=resnet18", "model.plugin_mode=fusion", *PHYSDEPTH])
-    add("plugin", "ResNet-18 + plug-in (refine)", ["model.host=resnet18", "model.plugin_mode=refine", *PHYSDEPTH])
     return r
 
 
@@ -66,7 +70,7 @@ ROWS = _rows()
 class Budget:
     """The equal training budget of every row."""
 
-    steps: int = 300
+    steps: int = 600
     height: int = 64
     width: int = 208
     batch_size: int = 4
@@ -173,6 +177,22 @@ def score_run(run_dir: Path, data_root: Path, budget: Budget) -> dict[str, Any]:
     return out
 
 
+def constant_reference(data_root: Path, budget: Budget) -> dict[str, float]:
+    """Test abs_rel of a constant depth map (median scaling makes its value irrelevant): the
+    level a row must beat to have learned any structure at all."""
+    import torch
+
+    from .data.folder import FolderDataset
+    from .eval.evaluate import Protocol, evaluate
+    ds = FolderDataset(data_root, "test", budget.height, budget.width, with_sources=False)
+    subset = torch.utils.data.Subset(ds, range(min(len(ds), budget.eval_images)))
+    proto = Protocol(split="test", dataset=f"folder:{data_root.name}", gt_source="synthetic z-depth")
+
+    def constant(image: torch.Tensor) -> torch.Tensor:
+        return torch.ones_like(image[:, :1])
+    return evaluate(constant, subset, proto, batch_size=8, progress=False, name="constant").mean
+
+
 def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1) -> list[dict]:
     """Run every row (and its seeds) with `jobs` trainings at a time; returns all results."""
     out = Path(out)
@@ -197,7 +217,9 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
     with ThreadPoolExecutor(max_workers=jobs) as pool:
         results = list(pool.map(one, tasks))
     from .io import write_json_atomic
-    write_json_atomic(out / "ablation.json", {"budget": budget.__dict__, "results": results})
+    constants = {c: constant_reference(root, budget) for c, root in roots.items()}
+    write_json_atomic(out / "ablation.json", {"budget": budget.__dict__, "constant": constants,
+                                              "results": results})
     return results
 
 
@@ -223,8 +245,10 @@ def _stat(values: list[float]) -> str:
     return f"{np.mean(values):.4f} ± {np.std(values):.4f}"
 
 
-def format_report(results: list[dict], budget: Budget) -> str:
-    """Markdown tables: one per ablation table, rows × (val abs_rel, test metrics, Cov)."""
+def format_report(results: list[dict], budget: Budget,
+                  constants: dict[str, dict[str, float]] | None = None) -> str:
+    """Markdown tables: one per ablation table, rows × (val abs_rel, test metrics, Cov); with
+    ``constants`` ({condition: metrics}) each table ends with the constant-depth reference."""
     from collections import defaultdict
     groups: dict[tuple[str, str], dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for res in results:
@@ -244,5 +268,9 @@ def format_report(results: list[dict], budget: Budget) -> str:
                 f"{_stat([r['test']['abs_rel'] for r in rs])} | {_stat([r['test']['sq_rel'] for r in rs])} | "
                 f"{_stat([r['test']['rmse'] for r in rs])} | {_stat([r['test']['a1'] for r in rs])} | "
                 f"{_stat([r['study']['score'] for r in rs])} | {sum(r['train_seconds'] for r in rs) / len(rs):.0f} |")
+        if constants and cond in constants:
+            c = constants[cond]
+            lines.append(f"| *constant depth (reference)* | – | – | {c['abs_rel']:.4f} | {c['sq_rel']:.4f} | "
+                         f"{c['rmse']:.4f} | {c['a1']:.4f} | – | – |")
         lines.append("")
     return "\n".join(lines)

@@ -22,7 +22,7 @@ class ModelConfig:
     """The depth network, the Physical Prior Module and the pose network."""
 
     preset: str = "tiny"
-    encoder: str = "vit_tiny_patch16_224"      # timm model name of the base encoder
+    encoder: str = "resnet18"                  # timm model name of the base encoder
     encoder_weights: str | None = None         # local .safetensors/.pth file, never a hub
     neck_dim: int = 192                        # UniDepth-style neck width (1024 in paper presets)
     decoder_channels: list[int] = field(default_factory=lambda: [16, 24, 48, 64, 96])
@@ -38,10 +38,12 @@ class ModelConfig:
     fixed_lambda: float = 1.0
     pose_variant: str = "sfmlearner"           # sfmlearner | short
     pose_channels: str = "R"
+    pose_translation_scale: float = 1.0        # translation output scale, metres (rotation: 0.01)
     host: str = ""                             # "" = PhysDepth's own base; "resnet18" = Monodepth2-style host
     plugin_mode: str = "fusion"                # with a host and use_ppm: fusion | refine (physdepth.plugin)
     min_depth: float = 0.1                     # depth = 1/(alpha*sigmoid + beta)
     max_depth: float = 80.0
+    init_depth: float | None = 10.0            # untrained depth (m); None: sigmoid(0) ~ 2*min_depth
 
 
 @dataclass
@@ -113,8 +115,12 @@ class Config:
 
 # The paper's presets; `tiny` is the CPU preset and the default.
 PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(encoder="vit_tiny_patch16_224", neck_dim=192, ppm_encoder="convnext_atto",
+    # From scratch (no weights can be fetched here), a CNN learns structure in hundreds of steps
+    # where a ViT-tiny did not: the default is a ResNet-18 pyramid. vit-tiny keeps the ViT path.
+    "tiny": dict(encoder="resnet18", neck_dim=192, ppm_encoder="convnext_atto",
                  decoder_channels=[16, 24, 48, 64, 96]),
+    "vit-tiny": dict(encoder="vit_tiny_patch16_224", neck_dim=192, ppm_encoder="convnext_atto",
+                     decoder_channels=[16, 24, 48, 64, 96]),
     "vitb32": dict(encoder="vit_base_patch32_224", neck_dim=1024, ppm_encoder="convnext_tiny",
                    decoder_channels=[32, 64, 128, 256, 512]),
     "vitb16": dict(encoder="vit_base_patch16_224", neck_dim=1024, ppm_encoder="convnext_tiny",

@@ -361,6 +361,7 @@ def build_plugged(cfg: Any) -> nn.Module:
     built from the ``model.ppm_*`` / ``mu_lambda`` options. The pose net follows
     ``model.pose_*``; the RCA form and g follow ``loss.rca_form`` / ``loss.g``.
     """
+    from physdepth.models.decoder import init_depth_head
     from physdepth.models.hosts import build_host
     m = cfg.model
     if m.use_ppm and m.plugin_mode not in MODES:
@@ -370,7 +371,9 @@ def build_plugged(cfg: Any) -> nn.Module:
     # would hold parameters no loss reaches (DDP needs every parameter used).
     host = build_host(m.host, m.min_depth, m.max_depth, 1 if refine else m.num_scales,
                       m.encoder_weights)
-    pose_net = PoseNet(m.pose_channels, m.pose_variant)
+    for head in host.decoder.dispconv:
+        init_depth_head(head.conv, m.init_depth, m.min_depth, m.max_depth)
+    pose_net = PoseNet(m.pose_channels, m.pose_variant, m.pose_translation_scale)
     if not m.use_ppm:
         return HostModel(host, pose_net, m.num_scales)
     ppm = PhysicalPriorModule.from_config(m)

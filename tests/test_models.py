@@ -92,7 +92,7 @@ def test_black_and_saturated_images_give_finite_outputs(tiny: PhysDepth) -> None
     assert (out.d_r > 0).all()
 
 
-@pytest.mark.parametrize("preset", [p for p in PRESETS if p != "tiny"])
+@pytest.mark.parametrize("preset", [p for p in PRESETS if p not in ("tiny", "vit-tiny")])
 def test_paper_presets_build_and_run(preset: str) -> None:
     torch.manual_seed(0)
     model = create_model(preset).eval()
@@ -113,6 +113,36 @@ def test_without_ppm_is_the_base_model() -> None:
     _check_depth_output(out, 2, 64, 96)
     assert out.d_r is None and out.f_r is None and out.mu is None and out.lam is None
     assert out.red is None
+
+
+def test_ppm_features_enter_the_decoder_at_zero_weight_and_then_learn() -> None:
+    """At initialisation the fused PPM features do not move the depth (the model starts as its
+    base), yet the zeroed weights take a gradient, so the fusion is learnt."""
+    import dataclasses
+    torch.manual_seed(0)
+    model = create_model("tiny").train()
+    x = _images(2, 64, 96)
+    ref = model(x).depth
+    handle = model.ppm.register_forward_hook(lambda mod, inp, out: dataclasses.replace(
+        out, features=[f + 5.0 * torch.randn_like(f) for f in out.features]))
+    perturbed = model(x)
+    handle.remove()
+    torch.testing.assert_close(perturbed.depth, ref, rtol=0, atol=0)
+    perturbed.depth.mean().backward()
+    fused = model.decoder.merge_convs[1][0].weight              # the merge at stride 8
+    extra = model.ppm.feature_channels[0]
+    assert fused.grad[:, -extra:].abs().sum() > 0
+
+
+def test_untrained_model_predicts_the_configured_initial_depth() -> None:
+    """model.init_depth sets the heads' bias: the untrained depth is near it everywhere (a depth
+    at the 0.1 m floor would make the first metric poses' flows leave the image)."""
+    torch.manual_seed(0)
+    with torch.no_grad():
+        depth = create_model("tiny", init_depth=10.0).eval()(_images(1, 64, 96)).depth
+    assert 5.0 < float(depth.median()) < 20.0
+    with pytest.raises(UserError, match="init_depth=100"):
+        create_model("tiny", init_depth=100.0)
 
 
 def _ppm_names(ppm: PhysicalPriorModule) -> set[str]:
@@ -182,7 +212,8 @@ def test_tiny_forward_backward_96x320_every_parameter_gets_a_finite_gradient() -
     missing = [n for n, p in model.named_parameters() if p.grad is None]
     assert missing == []        # DDP-safe: every parameter takes part in forward + pose
     assert all(torch.isfinite(p.grad).all() for p in model.parameters())
-    assert model.encoder.backbone.patch_embed.proj.weight.grad.abs().sum() > 0
+    first_encoder_weight = next(model.encoder.parameters())
+    assert first_encoder_weight.grad.abs().sum() > 0        # the gradient reaches the encoder stem
 
 
 @pytest.mark.parametrize("variant,convs", [("sfmlearner", 7), ("short", 2)])
@@ -194,7 +225,8 @@ def test_pose_net(variant: str, convs: int) -> None:
     assert not isinstance(net.net[-1], torch.nn.ReLU)     # no activation on the last layer
     axisangle, translation = net(_images(2, 64, 96), _images(6, 64, 96).view(2, 3, 3, 64, 96))
     assert axisangle.shape == translation.shape == (2, 3, 3)
-    assert translation.abs().max() < 0.05                  # 0.01 output scaling: near identity
+    # Zero-initialised head: the untrained net predicts exactly the identity motion.
+    assert translation.abs().max() == 0 and axisangle.abs().max() == 0
     with pytest.raises(UserError, match="sources"):
         net(_images(2, 64, 96), _images(2, 64, 96))
     assert PoseNet("RGB").net[0].in_channels == 6

@@ -19,7 +19,8 @@ def test_nonfinite_steps_are_skipped_then_stop(monkeypatch):
     module.log = module.log_dict = lambda *a, **k: None
     batch = torch.utils.data.default_collate([SyntheticDataset("night", "train", 2, 64, 128)[i] for i in range(2)])
     real = train_mod.compute_losses
-    before = {k: v.clone() for k, v in module.state_dict().items()}
+    # Parameters, not buffers: BatchNorm running statistics move with every training forward.
+    before = {k: v.detach().clone() for k, v in module.named_parameters()}
     monkeypatch.setattr(train_mod, "compute_losses",
                         lambda *a, **k: {"loss": torch.tensor(float("nan")), "terms": {}})
     assert module.training_step(batch, 0) is None
@@ -34,5 +35,5 @@ def test_nonfinite_steps_are_skipped_then_stop(monkeypatch):
     module.training_step(batch, 4)
     with pytest.raises(train_mod.NonFiniteLossError, match="3 non-finite losses in a row"):
         module.training_step(batch, 5)
-    after = module.state_dict()
+    after = dict(module.named_parameters())
     assert all(torch.equal(before[k], after[k]) for k in before)   # no optimizer step was taken here

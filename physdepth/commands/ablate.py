@@ -11,7 +11,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/ablation", help="output folder (resumable)")
     p.add_argument("--rows", default="all", help="all, or tables / conditions: main,channel,attenuation,"
                    "fr,mu_lambda,g,blds,plugin,night,fog,day")
-    p.add_argument("--steps", type=int, default=300, help="training steps per row")
+    p.add_argument("--steps", type=int, default=600, help="training steps per row")
     p.add_argument("--height", type=int, default=64)
     p.add_argument("--width", type=int, default=208)
     p.add_argument("--seeds", default="0", help="comma list; repeated only for --repeat tables")
@@ -32,7 +32,9 @@ def run(args: argparse.Namespace) -> int:
     budget = Budget(steps=args.steps, height=args.height, width=args.width, seeds=seeds,
                     repeat_tables=tuple(args.repeat.split(",")))
     results = run_ablation(args.out, select(args.rows), budget, jobs=args.jobs)
-    report = format_report(results, budget)
+    import json
+    constants = json.loads((Path(args.out) / "ablation.json").read_text())["constant"]
+    report = format_report(results, budget, constants)
     print(report)
     if args.report:
         with atomic_open(Path(args.report)) as f:

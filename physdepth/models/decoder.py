@@ -7,6 +7,8 @@ With no extra features it is the base MDE decoder alone.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -29,6 +31,23 @@ def logits_to_depth(x: torch.Tensor, min_depth: float = 0.1,
     alpha, beta = depth_range_constants(min_depth, max_depth)
     disp = alpha * torch.sigmoid(x) + beta
     return 1.0 / disp, disp
+
+
+def init_depth_head(head: nn.Conv2d, depth: float | None, min_depth: float, max_depth: float) -> None:
+    """Set a disparity head's bias so the untrained network predicts about ``depth`` metres
+    everywhere (None: PyTorch's default, sigmoid(0), about 2 x min_depth = 0.2 m).
+
+    Why: velocity supervision makes the pose translations metric (~1 m a frame when driving);
+    from a 0.2 m start the photometric term instead pulls them down to centimetres to match, and
+    the depth sits on its floor for hundreds of steps (BENCHMARKS.md, training recipe)."""
+    if depth is None:
+        return
+    if not min_depth < depth < max_depth:
+        raise UserError(f"init_depth={depth}: must lie inside the depth range ({min_depth}, {max_depth})")
+    alpha, beta = depth_range_constants(min_depth, max_depth)
+    p = (1.0 / depth - beta) / alpha
+    with torch.no_grad():
+        head.bias.fill_(math.log(p / (1.0 - p)))
 
 
 class AttentionBlock(nn.Module):
@@ -105,6 +124,16 @@ class DepthDecoder(nn.Module):
             skip = skip_channels.get(stride, 0) + extra_channels.get(stride, 0)
             self.merge_convs.append(_conv(channels[i] + skip, channels[i]))
             cin = channels[i]
+        # Extra (PPM) features come last in each concatenation and start with zero weight: the
+        # untrained model with the PPM predicts exactly what the base model does, so the fusion
+        # cannot knock the young depth onto its floor or ceiling; the weights grow as training
+        # finds the features useful (as the plug-in's widened host convolutions do).
+        with torch.no_grad():
+            if extra_channels.get(32):
+                self.up_convs[0][0].weight[:, -extra_channels[32]:] = 0
+            for n, i in enumerate(range(4, -1, -1)):
+                if extra_channels.get(2 ** i):
+                    self.merge_convs[n][0].weight[:, -extra_channels[2 ** i]:] = 0
         self.heads = nn.ModuleList(nn.Conv2d(channels[i], 1, 3, padding=1, padding_mode="replicate")
                                    for i in range(num_scales))
 

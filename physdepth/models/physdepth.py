@@ -10,7 +10,7 @@ from torch import nn
 from physdepth.config import PRESETS, ModelConfig
 from physdepth.errors import UserError
 from physdepth.losses.rca import rca_depth
-from physdepth.models.decoder import AttentionBlock, DepthDecoder
+from physdepth.models.decoder import AttentionBlock, DepthDecoder, init_depth_head
 from physdepth.models.encoders import UniDepthNeck, build_encoder, crop_to, pad_to_multiple
 from physdepth.models.output import DepthOutput
 from physdepth.models.pose import PoseNet
@@ -51,7 +51,9 @@ class PhysDepth(nn.Module):
         skips = dict(zip(self.encoder.strides[:3], self.encoder.channels[:3]))
         self.decoder = DepthDecoder(cfg.neck_dim, skips, extra, dec, cfg.num_scales,
                                     cfg.min_depth, cfg.max_depth)
-        self.pose_net = PoseNet(cfg.pose_channels, cfg.pose_variant)
+        for head in self.decoder.heads:
+            init_depth_head(head, cfg.init_depth, cfg.min_depth, cfg.max_depth)
+        self.pose_net = PoseNet(cfg.pose_channels, cfg.pose_variant, cfg.pose_translation_scale)
         self.rca_form: str = getattr(cfg, "rca_form", "exp")
         self.rca_g: float = getattr(cfg, "rca_g", 1.3938)
 
@@ -97,7 +99,7 @@ def model_config(preset: str = "tiny", **overrides: Any) -> ModelConfig:
 
 
 def create_model(preset: str = "tiny", **overrides: Any) -> PhysDepth:
-    """Build a PhysDepth model from a preset (tiny, vitb32, vitb16, convnext-t, midas) and
+    """Build a PhysDepth model from a preset (tiny, vit-tiny, vitb32, vitb16, convnext-t, midas) and
     ModelConfig field overrides, e.g. ``create_model("tiny", use_ppm=False)``.
 
     Weights are random unless ``encoder_weights`` / ``ppm_weights`` name LOCAL files. The

@@ -3,8 +3,8 @@
 Each (target, source) pair is stacked along channels (the red channel by default, so 2 input
 channels) and mapped to 6 numbers: axis-angle rotation and translation of the motion from the
 target to the source. Stride-2 convolutions with ReLU, a 1x1 convolution to 6 channels with no
-activation, a global mean and a 0.01 output scaling (SfMLearner / Monodepth2) so the initial
-poses are near identity. ``variant="short"`` is the paper's shortened net: 2 convolutions + 1x1.
+activation (zero-initialised, so the first poses are the identity), a global mean, and output
+scales of 0.01 for rotation (SfMLearner / Monodepth2) and 1 for translation (metres). ``variant="short"`` is the paper's shortened net: 2 convolutions + 1x1.
 """
 from __future__ import annotations
 
@@ -19,7 +19,11 @@ VARIANTS = {
     "sfmlearner": [(16, 7), (32, 5), (64, 3), (128, 3), (256, 3), (256, 3), (256, 3)],
     "short": [(16, 7), (32, 5)],
 }
-OUTPUT_SCALE = 0.01
+ROTATION_SCALE = 0.01      # SfMLearner / Monodepth2: near-identity rotations at the start
+# Translations are in metres from the start (the velocity term supervises their length): with
+# Monodepth2's 0.01 the pose head needs thousands of Adam steps to reach ~1 m a frame, and the
+# depth meanwhile collapses onto its 0.1 m floor (measured: BENCHMARKS.md, training recipe).
+TRANSLATION_SCALE = 1.0
 
 
 class PoseNet(nn.Module):
@@ -30,8 +34,12 @@ class PoseNet(nn.Module):
         variant: "sfmlearner" (7 convolutions) or "short" (2 convolutions).
     """
 
-    def __init__(self, channels: str = "R", variant: str = "sfmlearner") -> None:
+    def __init__(self, channels: str = "R", variant: str = "sfmlearner",
+                 translation_scale: float = TRANSLATION_SCALE) -> None:
         super().__init__()
+        if not translation_scale > 0:
+            raise UserError(f"pose_translation_scale={translation_scale}: must be > 0")
+        self.translation_scale = float(translation_scale)
         self.index = channel_indices(channels, "pose_channels")
         if variant not in VARIANTS:
             raise UserError(f"pose_variant={variant!r}: must be one of {', '.join(VARIANTS)}")
@@ -40,7 +48,14 @@ class PoseNet(nn.Module):
         for cout, k in VARIANTS[variant]:
             layers += [nn.Conv2d(cin, cout, k, stride=2, padding=k // 2), nn.ReLU(inplace=True)]
             cin = cout
-        layers.append(nn.Conv2d(cin, 6, 1))
+        head = nn.Conv2d(cin, 6, 1)
+        # Zero-initialised: the first poses are exactly the identity. The velocity term pulls
+        # the translation along its current direction (d|t|/dt = t/|t|), so a random initial
+        # direction would be inflated to metres sideways before the photometric term can turn it
+        # forward; from zero, the photometric gradient picks the direction first.
+        nn.init.zeros_(head.weight)
+        nn.init.zeros_(head.bias)
+        layers.append(head)
         self.net = nn.Sequential(*layers)
 
     def forward(self, target: torch.Tensor, sources: torch.Tensor,
@@ -64,8 +79,9 @@ class PoseNet(nn.Module):
         src = sources[:, :, self.index]
         first, second = torch.where(flip, src, tgt), torch.where(flip, tgt, src)
         pairs = torch.cat([first, second], 2).flatten(0, 1)
-        out = self.net((pairs - 0.45) / 0.225).mean((2, 3)) * OUTPUT_SCALE
+        out = self.net((pairs - 0.45) / 0.225).mean((2, 3))
         axisangle, translation = out.view(b, s, 6).split(3, dim=-1)
+        axisangle, translation = axisangle * ROTATION_SCALE, translation * self.translation_scale
         inv_axis, inv_trans = invert_pose(axisangle, translation)
         f = flip.view(1, s, 1)
         return torch.where(f, inv_axis, axisangle), torch.where(f, inv_trans, translation)
