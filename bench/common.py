@@ -115,10 +115,12 @@ def resnet18_host(min_depth: float = 0.1, max_depth: float = 80.0) -> torch.nn.M
 
 
 def inference_models() -> dict[str, torch.nn.Module]:
-    """The three models every inference bench compares, in eval mode."""
+    """The models every inference bench compares, in eval mode: tiny with and without the PPM,
+    the ViT variant of tiny, and a Monodepth2 ResNet-18 when timm has it."""
     from physdepth.models import create_model
     models = {"tiny": create_model("tiny").eval(),
-              "tiny (no PPM)": create_model("tiny", use_ppm=False).eval()}
+              "tiny (no PPM)": create_model("tiny", use_ppm=False).eval(),
+              "vit-tiny": create_model("vit-tiny").eval()}
     host = resnet18_host()
     if host is not None:
         models["ResNet-18 (Monodepth2)"] = host.eval()

@@ -153,21 +153,26 @@ def run_row(row: Row, seed: int, data_root: Path, run_dir: Path, budget: Budget,
     return result
 
 
-def score_run(run_dir: Path, data_root: Path, budget: Budget) -> dict[str, Any]:
-    """val + test Eigen metrics and the test attenuation-study score of a finished run."""
+def _score(predict_fn: Any, data_root: Path, split: str, budget: Budget, name: str | None = None
+           ) -> dict[str, float]:
+    """Mean Eigen metrics of ``predict_fn`` on the first ``budget.eval_images`` of a split."""
     import torch
 
     from .data.folder import FolderDataset
     from .eval.evaluate import Protocol, evaluate
+    ds = FolderDataset(data_root, split, budget.height, budget.width, with_sources=False)
+    subset = torch.utils.data.Subset(ds, range(min(len(ds), budget.eval_images)))
+    proto = Protocol(split=split, dataset=f"folder:{data_root.name}", gt_source="synthetic z-depth")
+    return evaluate(predict_fn, subset, proto, batch_size=8, progress=False, name=name).mean
+
+
+def score_run(run_dir: Path, data_root: Path, budget: Budget) -> dict[str, Any]:
+    """val + test Eigen metrics and the test attenuation-study score of a finished run."""
+    from .data.folder import FolderDataset
     from .inference import load
     from .study import DEFAULT_BETAS, attenuation_study
     predictor = load(run_dir)
-    out: dict[str, Any] = {}
-    for split in ("val", "test"):
-        ds = FolderDataset(data_root, split, budget.height, budget.width, with_sources=False)
-        subset = torch.utils.data.Subset(ds, range(min(len(ds), budget.eval_images)))
-        proto = Protocol(split=split, dataset=f"folder:{data_root.name}", gt_source="synthetic z-depth")
-        out[split] = evaluate(predictor, subset, proto, batch_size=8, progress=False).mean
+    out: dict[str, Any] = {split: _score(predictor, data_root, split, budget) for split in ("val", "test")}
     ds = FolderDataset(data_root, "test", budget.height, budget.width, with_sources=False)
     study = attenuation_study({"row": predictor}, ds, DEFAULT_BETAS, max_images=budget.study_images,
                               progress=False, level_batch=4)
@@ -182,15 +187,9 @@ def constant_reference(data_root: Path, budget: Budget) -> dict[str, float]:
     level a row must beat to have learned any structure at all."""
     import torch
 
-    from .data.folder import FolderDataset
-    from .eval.evaluate import Protocol, evaluate
-    ds = FolderDataset(data_root, "test", budget.height, budget.width, with_sources=False)
-    subset = torch.utils.data.Subset(ds, range(min(len(ds), budget.eval_images)))
-    proto = Protocol(split="test", dataset=f"folder:{data_root.name}", gt_source="synthetic z-depth")
-
     def constant(image: torch.Tensor) -> torch.Tensor:
         return torch.ones_like(image[:, :1])
-    return evaluate(constant, subset, proto, batch_size=8, progress=False, name="constant").mean
+    return _score(constant, data_root, "test", budget, name="constant")
 
 
 def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1) -> list[dict]:
