@@ -253,23 +253,27 @@ def format_report(results: list[dict], budget: Budget,
     for res in results:
         groups[(res["table"], res["condition"])][res["label"]].append(res)
     lines = [f"Budget: {budget.steps} steps, batch {budget.batch_size}, {budget.width}×{budget.height}, "
-             f"tiny preset, Adam 2e-4; data: synthetic ({budget.sequences} sequences × {budget.frames} frames "
+             "tiny preset (ResNet-18 encoder, random init), Adam 2e-4; data: synthetic "
+             f"({budget.sequences} sequences × {budget.frames} frames "
              f"per condition, seed 1000), {budget.eval_images} val / test images, study on "
              f"{budget.study_images} test images, β = 0…0.05 (11 levels). Metrics: median scaling, 0.001–80 m. "
-             "Values with ± are mean ± std over seeds.", ""]
+             "Values with ± are mean ± std over seeds; Cov is averaged over the seeds that did not "
+             "collapse to a constant map (`collapsed`), for which it is undefined.", ""]
     for (table, cond), rows in groups.items():
         lines += [f"### {TABLE_TITLES.get(table, table)} — {cond}", "",
-                  "| row | seeds | val abs_rel | test abs_rel | test sq_rel | test rmse | test a1 | Cov (mean ρ) | train s |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "| row | seeds | collapsed | val abs_rel | test abs_rel | test sq_rel | test rmse | test a1 | Cov (mean ρ) | train s |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for label, rs in rows.items():
+            # A run whose every test map is constant has collapsed: the study cannot score it.
+            collapsed = sum(1 for r in rs if r["study"].get("n_scored", 1) == 0)
             lines.append(
-                f"| {label} | {len(rs)} | {_stat([r['val']['abs_rel'] for r in rs])} | "
+                f"| {label} | {len(rs)} | {collapsed} | {_stat([r['val']['abs_rel'] for r in rs])} | "
                 f"{_stat([r['test']['abs_rel'] for r in rs])} | {_stat([r['test']['sq_rel'] for r in rs])} | "
                 f"{_stat([r['test']['rmse'] for r in rs])} | {_stat([r['test']['a1'] for r in rs])} | "
                 f"{_stat([r['study']['score'] for r in rs])} | {sum(r['train_seconds'] for r in rs) / len(rs):.0f} |")
         if constants and cond in constants:
             c = constants[cond]
-            lines.append(f"| *constant depth (reference)* | – | – | {c['abs_rel']:.4f} | {c['sq_rel']:.4f} | "
+            lines.append(f"| *constant depth (reference)* | – | – | – | {c['abs_rel']:.4f} | {c['sq_rel']:.4f} | "
                          f"{c['rmse']:.4f} | {c['a1']:.4f} | – | – |")
         lines.append("")
     return "\n".join(lines)
