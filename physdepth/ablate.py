@@ -244,6 +244,15 @@ def _stat(values: list[float]) -> str:
     return f"{np.mean(values):.4f} ± {np.std(values):.4f}"
 
 
+def _collapsed(result: dict, constant_abs_rel: float | None) -> bool:
+    """A run that predicts a constant map: the study finds every map constant, or its test
+    abs_rel equals the constant map's to within 1e-3 (nearly constant maps, whose Cov would be
+    rank noise)."""
+    if result["study"].get("n_scored", 1) == 0:
+        return True
+    return constant_abs_rel is not None and abs(result["test"]["abs_rel"] - constant_abs_rel) < 1e-3
+
+
 def format_report(results: list[dict], budget: Budget,
                   constants: dict[str, dict[str, float]] | None = None) -> str:
     """Markdown tables: one per ablation table, rows × (val abs_rel, test metrics, Cov); with
@@ -264,13 +273,15 @@ def format_report(results: list[dict], budget: Budget,
                   "| row | seeds | collapsed | val abs_rel | test abs_rel | test sq_rel | test rmse | test a1 | Cov (mean ρ) | train s |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for label, rs in rows.items():
-            # A run whose every test map is constant has collapsed: the study cannot score it.
-            collapsed = sum(1 for r in rs if r["study"].get("n_scored", 1) == 0)
+            const = constants.get(cond, {}).get("abs_rel") if constants else None
+            collapsed = sum(1 for r in rs if _collapsed(r, const))
+            scored = [r for r in rs if not _collapsed(r, const)]
             lines.append(
                 f"| {label} | {len(rs)} | {collapsed} | {_stat([r['val']['abs_rel'] for r in rs])} | "
                 f"{_stat([r['test']['abs_rel'] for r in rs])} | {_stat([r['test']['sq_rel'] for r in rs])} | "
                 f"{_stat([r['test']['rmse'] for r in rs])} | {_stat([r['test']['a1'] for r in rs])} | "
-                f"{_stat([r['study']['score'] for r in rs])} | {sum(r['train_seconds'] for r in rs) / len(rs):.0f} |")
+                f"{_stat([r['study']['score'] for r in scored])} | "
+                f"{sum(r['train_seconds'] for r in rs) / len(rs):.0f} |")
         if constants and cond in constants:
             c = constants[cond]
             lines.append(f"| *constant depth (reference)* | – | – | – | {c['abs_rel']:.4f} | {c['sq_rel']:.4f} | "
