@@ -83,8 +83,8 @@ class Budget:
     extra: tuple[str, ...] = field(default_factory=tuple)
 
 
-# The rows a 2-core CPU can afford in one session: the main comparison on every condition,
-# Model B, one row each of the channel and attenuation-form tables, and the plug-in.
+# A quicker subset (`--rows core`): the main comparison on every condition, Model B, one row
+# each of the channel and attenuation-form tables, and the plug-in.
 CORE = ("night:main:base", "night:main:+PPM", "night:main:+PPM+RCA (PhysDepth)",
         "fog:main:base", "fog:main:+PPM+RCA (PhysDepth)", "day:main:base",
         "day:main:+PPM+RCA (PhysDepth)", "night:blds:Model B (augment-only)",
@@ -272,10 +272,10 @@ def format_report(results: list[dict], budget: Budget,
         lines += [f"### {TABLE_TITLES.get(table, table)} — {cond}", "",
                   "| row | seeds | collapsed | val abs_rel | test abs_rel | test sq_rel | test rmse | test a1 | Cov (mean ρ) | train s |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
+        const = constants.get(cond, {}).get("abs_rel") if constants else None
         for label, rs in rows.items():
-            const = constants.get(cond, {}).get("abs_rel") if constants else None
-            collapsed = sum(1 for r in rs if _collapsed(r, const))
             scored = [r for r in rs if not _collapsed(r, const)]
+            collapsed = len(rs) - len(scored)
             lines.append(
                 f"| {label} | {len(rs)} | {collapsed} | {_stat([r['val']['abs_rel'] for r in rs])} | "
                 f"{_stat([r['test']['abs_rel'] for r in rs])} | {_stat([r['test']['sq_rel'] for r in rs])} | "

@@ -27,6 +27,7 @@ from torch import nn
 
 from physdepth.errors import UserError
 from physdepth.losses.rca import rca_depth
+from physdepth.models.decoder import init_depth_head
 from physdepth.models.encoders import crop_to, pad_to_multiple
 from physdepth.models.output import DepthOutput
 from physdepth.models.pose import PoseNet
@@ -361,7 +362,6 @@ def build_plugged(cfg: Any) -> nn.Module:
     built from the ``model.ppm_*`` / ``mu_lambda`` options. The pose net follows
     ``model.pose_*``; the RCA form and g follow ``loss.rca_form`` / ``loss.g``.
     """
-    from physdepth.models.decoder import init_depth_head
     from physdepth.models.hosts import build_host
     m = cfg.model
     if m.use_ppm and m.plugin_mode not in MODES:
