@@ -79,7 +79,7 @@ class Budget:
     eval_images: int = 48
     study_images: int = 16
     seeds: tuple[int, ...] = (0,)
-    repeat_tables: tuple[str, ...] = ("main",)      # repeated over seeds on night
+    repeat_tables: tuple[str, ...] = ("main",)      # tables run for every seed, all conditions
     extra: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -199,8 +199,7 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
     roots = {c: prepare_data(out, c, budget) for c in conditions}
     tasks = []
     for row in rows:
-        repeated = row.table in budget.repeat_tables and row.condition == "night"
-        seeds = budget.seeds if repeated else budget.seeds[:1]
+        seeds = budget.seeds if row.table in budget.repeat_tables else budget.seeds[:1]
         tasks += [(row, s) for s in seeds]
     threads = max(1, (os.cpu_count() or 2) // jobs)
     print(f"ablation: {len(tasks)} trainings of {budget.steps} steps at {budget.width}x{budget.height}, "

@@ -39,6 +39,7 @@ class ModelConfig:
     pose_variant: str = "sfmlearner"           # sfmlearner | short
     pose_channels: str = "R"
     pose_translation_scale: float = 1.0        # translation output scale, metres (rotation: 0.01)
+    pose_init_forward: float = 0.5             # untrained pose: this many metres straight ahead
     host: str = ""                             # "" = PhysDepth's own base; "resnet18" = Monodepth2-style host
     plugin_mode: str = "fusion"                # with a host and use_ppm: fusion | refine (physdepth.plugin)
     min_depth: float = 0.1                     # depth = 1/(alpha*sigmoid + beta)

@@ -373,7 +373,8 @@ def build_plugged(cfg: Any) -> nn.Module:
                       m.encoder_weights)
     for head in host.decoder.dispconv:
         init_depth_head(head.conv, m.init_depth, m.min_depth, m.max_depth)
-    pose_net = PoseNet(m.pose_channels, m.pose_variant, m.pose_translation_scale)
+    pose_net = PoseNet(m.pose_channels, m.pose_variant, m.pose_translation_scale,
+                       m.pose_init_forward)
     if not m.use_ppm:
         return HostModel(host, pose_net, m.num_scales)
     ppm = PhysicalPriorModule.from_config(m)

@@ -13,6 +13,7 @@ from physdepth.config import PRESETS
 from physdepth.errors import UserError
 from physdepth.models import (DepthDecoder, PhysDepth, PhysicalPriorModule, PoseNet, ViTEncoder,
                               create_model, depth_range_constants, logits_to_depth, model_config)
+from physdepth.models.pose import INIT_FORWARD
 from physdepth.models.ppm import CHANNEL_SETS, F_EPS
 
 G = 1.3938
@@ -225,8 +226,17 @@ def test_pose_net(variant: str, convs: int) -> None:
     assert not isinstance(net.net[-1], torch.nn.ReLU)     # no activation on the last layer
     axisangle, translation = net(_images(2, 64, 96), _images(6, 64, 96).view(2, 3, 3, 64, 96))
     assert axisangle.shape == translation.shape == (2, 3, 3)
-    # Zero-initialised head: the untrained net predicts exactly the identity motion.
-    assert translation.abs().max() == 0 and axisangle.abs().max() == 0
+    # Untrained: no rotation and INIT_FORWARD metres straight ahead. Three sources all count as
+    # later frames (ahead of the target: scene points come closer, -z).
+    assert axisangle.abs().max() == 0
+    forward = torch.tensor([0.0, 0.0, INIT_FORWARD])
+    torch.testing.assert_close(translation, -forward.expand(2, 3, 3))
+    # With [t-1, t+1] the t-1 source is behind the target: points move away from it (+z).
+    _, two = net(_images(1, 64, 96), _images(2, 64, 96).unsqueeze(0))
+    torch.testing.assert_close(two[0], torch.stack([forward, -forward]))
+    assert PoseNet(init_forward=0.0)(_images(1, 64, 96), _images(2, 64, 96).unsqueeze(0))[1].abs().max() == 0
+    with pytest.raises(UserError, match="pose_init_forward"):
+        PoseNet(init_forward=float("nan"))
     with pytest.raises(UserError, match="sources"):
         net(_images(2, 64, 96), _images(2, 64, 96))
     assert PoseNet("RGB").net[0].in_channels == 6

@@ -137,7 +137,9 @@ def _assert_physical_output(out: DepthOutput, b: int, h: int, w: int, scales: in
 @pytest.mark.parametrize("mode", ["fusion", "refine"])
 def test_unseen_user_model_trains_in_both_modes(batch: dict, mode: str) -> None:
     torch.manual_seed(0)
-    pose = PoseNet(variant="short")             # small: keeps the test fast on 2 cores
+    # Small (keeps the test fast on 2 cores) and from the identity motion, so the reprojection
+    # error has room to fall within 30 steps (the default forward start explains most of it).
+    pose = PoseNet(variant="short", init_forward=0.0)
     if mode == "fusion":
         model: nn.Module = FusionPlugin(UserDepthNet(PPM_CHANNELS), _small_ppm(), pose)
     else:

@@ -53,7 +53,8 @@ class PhysDepth(nn.Module):
                                     cfg.min_depth, cfg.max_depth)
         for head in self.decoder.heads:
             init_depth_head(head, cfg.init_depth, cfg.min_depth, cfg.max_depth)
-        self.pose_net = PoseNet(cfg.pose_channels, cfg.pose_variant, cfg.pose_translation_scale)
+        self.pose_net = PoseNet(cfg.pose_channels, cfg.pose_variant, cfg.pose_translation_scale,
+                                cfg.pose_init_forward)
         self.rca_form: str = getattr(cfg, "rca_form", "exp")
         self.rca_g: float = getattr(cfg, "rca_g", 1.3938)
 

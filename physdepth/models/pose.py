@@ -3,10 +3,14 @@
 Each (target, source) pair is stacked along channels (the red channel by default, so 2 input
 channels) and mapped to 6 numbers: axis-angle rotation and translation of the motion from the
 target to the source. Stride-2 convolutions with ReLU, a 1x1 convolution to 6 channels with no
-activation (zero-initialised, so the first poses are the identity), a global mean, and output
-scales of 0.01 for rotation (SfMLearner / Monodepth2) and 1 for translation (metres). ``variant="short"`` is the paper's shortened net: 2 convolutions + 1x1.
+activation (zero weights and a forward-motion bias, so the untrained net predicts no rotation
+and INIT_FORWARD metres straight ahead for every pair), a global mean, and output scales of
+0.01 for rotation (SfMLearner / Monodepth2) and 1 for translation (metres).
+``variant="short"`` is the paper's shortened net: 2 convolutions + 1x1.
 """
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
@@ -24,6 +28,11 @@ ROTATION_SCALE = 0.01      # SfMLearner / Monodepth2: near-identity rotations at
 # Monodepth2's 0.01 the pose head needs thousands of Adam steps to reach ~1 m a frame, and the
 # depth meanwhile collapses onto its 0.1 m floor (measured: BENCHMARKS.md, training recipe).
 TRANSLATION_SCALE = 1.0
+# The untrained net predicts this forward motion (metres, earlier frame -> later frame). From
+# zero, Adam's first steps move every translation output by about lr whatever its gradient, so
+# the direction starts near (1, 1, 1)/sqrt(3); the velocity term then lengthens it along that
+# direction and the depth map escapes to its ceiling (measured: BENCHMARKS.md, training recipe).
+INIT_FORWARD = 0.5
 
 
 class PoseNet(nn.Module):
@@ -35,10 +44,13 @@ class PoseNet(nn.Module):
     """
 
     def __init__(self, channels: str = "R", variant: str = "sfmlearner",
-                 translation_scale: float = TRANSLATION_SCALE) -> None:
+                 translation_scale: float = TRANSLATION_SCALE,
+                 init_forward: float = INIT_FORWARD) -> None:
         super().__init__()
         if not translation_scale > 0:
             raise UserError(f"pose_translation_scale={translation_scale}: must be > 0")
+        if not math.isfinite(init_forward):
+            raise UserError(f"pose_init_forward={init_forward}: must be a finite number of metres")
         self.translation_scale = float(translation_scale)
         self.index = channel_indices(channels, "pose_channels")
         if variant not in VARIANTS:
@@ -49,12 +61,15 @@ class PoseNet(nn.Module):
             layers += [nn.Conv2d(cin, cout, k, stride=2, padding=k // 2), nn.ReLU(inplace=True)]
             cin = cout
         head = nn.Conv2d(cin, 6, 1)
-        # Zero-initialised: the first poses are exactly the identity. The velocity term pulls
-        # the translation along its current direction (d|t|/dt = t/|t|), so a random initial
-        # direction would be inflated to metres sideways before the photometric term can turn it
-        # forward; from zero, the photometric gradient picks the direction first.
+        # Zero weights: every pair starts from the same motion, no rotation and `init_forward`
+        # metres straight ahead. The velocity term lengthens a translation along its current
+        # direction (d|t|/dt = t/|t|), so the start must already point forward: a random head
+        # or a zero one (see INIT_FORWARD) gets inflated sideways.
         nn.init.zeros_(head.weight)
         nn.init.zeros_(head.bias)
+        with torch.no_grad():
+            # Forward motion moves scene points towards the camera: z decreases by the distance.
+            head.bias[5] = -float(init_forward) / self.translation_scale
         layers.append(head)
         self.net = nn.Sequential(*layers)
 
