@@ -29,6 +29,26 @@ class NonFiniteLossError(RuntimeError):
     """Too many non-finite losses in a row: training stopped before weights were corrupted."""
 
 
+# A depth map whose log varies by less than this (about ±5 %) carries no scene structure.
+FLAT_LOG_STD = 0.05
+
+
+def flat_map_message(log_depth_std: float, median_depth: float, min_depth: float,
+                     max_depth: float) -> str | None:
+    """A warning when validation depth maps have collapsed (flat, or on the range's floor or
+    ceiling), else None. Such a run scores like a constant map: more steps rarely rescue it."""
+    where = ""
+    if median_depth >= 0.95 * max_depth:
+        where = f" at the {max_depth:g} m ceiling"
+    elif median_depth <= 1.05 * min_depth:
+        where = f" at the {min_depth:g} m floor"
+    if log_depth_std >= FLAT_LOG_STD and not where:
+        return None
+    return (f"validation depth has collapsed to a flat map{where} (median {median_depth:.3g} m, "
+            f"std of log depth {log_depth_std:.3f}): try another train.seed, local pretrained "
+            "weights (model.encoder_weights) or a lower train.lr")
+
+
 class PhysDepthModule(L.LightningModule):
     """Self-supervised training of PhysDepth: photometric + RCA + velocity + smoothness."""
 
@@ -42,6 +62,7 @@ class PhysDepthModule(L.LightningModule):
         self.nonfinite_in_row = 0
         self.nonfinite_total = 0
         self._pending_rng: dict | None = None
+        self._val_log_depth: list[torch.Tensor] = []
 
     # ------------------------------------------------------------------ steps
     def forward(self, image: torch.Tensor):
@@ -96,6 +117,7 @@ class PhysDepthModule(L.LightningModule):
         if depth.shape[-2:] != gt.shape[-2:]:
             depth = torch.nn.functional.interpolate(depth, size=gt.shape[-2:], mode="bilinear",
                                                     align_corners=False)
+        self._val_log_depth.append(depth.detach().float().clamp(min=1e-6).log().flatten().cpu())
         values = []
         for p, g in zip(depth.float().cpu().numpy(), gt.float().cpu().numpy()):
             m = depth_metrics(p[0], g[0], max_depth=self.cfg.train.eval_max_depth)
@@ -104,6 +126,22 @@ class PhysDepthModule(L.LightningModule):
         if values:
             self.log("val/abs_rel", float(sum(values) / len(values)), prog_bar=True,
                      batch_size=len(values), sync_dist=True)
+
+    def on_validation_epoch_start(self) -> None:
+        self._val_log_depth = []
+
+    def on_validation_epoch_end(self) -> None:
+        """Log the spread of the val depth maps and warn when they have collapsed to a flat map."""
+        if not self._val_log_depth:
+            return
+        log_depth = torch.cat(self._val_log_depth)
+        self._val_log_depth = []
+        spread = float(log_depth.std()) if log_depth.numel() > 1 else 0.0
+        median = float(log_depth.median().exp())
+        self.log("val/log_depth_std", spread, batch_size=1)
+        message = flat_map_message(spread, median, self.cfg.model.min_depth, self.cfg.model.max_depth)
+        if message is not None:
+            log.warning("step %d: %s", self.global_step, message)
 
     def configure_optimizers(self):
         return torch.optim.Adam(self.parameters(), lr=self.cfg.train.lr, betas=(0.9, 0.999))

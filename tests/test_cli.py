@@ -28,6 +28,17 @@ def test_train_writes_weights_metrics_and_predictions(run_dir):
     assert 0 < metrics["mean"]["abs_rel"] < 10
     assert list((run_dir / "predictions").glob("*.png"))
     assert (run_dir / "logs" / "metrics.csv").is_file()
+    # Validation logs the spread of its depth maps (what the collapse warning reads).
+    assert "val/log_depth_std" in (run_dir / "logs" / "metrics.csv").read_text().splitlines()[0]
+
+
+def test_flat_map_message_names_the_collapse():
+    from physdepth.train import flat_map_message
+    assert flat_map_message(0.4, 12.0, 0.1, 80.0) is None            # a structured map
+    assert "80 m ceiling" in flat_map_message(0.4, 79.5, 0.1, 80.0)  # structured but saturated
+    assert "0.1 m floor" in flat_map_message(0.3, 0.1, 0.1, 80.0)
+    flat = flat_map_message(0.01, 10.0, 0.1, 80.0)
+    assert "flat map" in flat and "ceiling" not in flat and "train.seed" in flat
 
 
 def test_resume_continues_to_the_new_step_count(run_dir):
