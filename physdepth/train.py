@@ -138,7 +138,7 @@ class PhysDepthModule(L.LightningModule):
         self._val_log_depth = []
         spread = float(log_depth.std()) if log_depth.numel() > 1 else 0.0
         median = float(log_depth.median().exp())
-        self.log("val/log_depth_std", spread, batch_size=1)
+        self.log("val/log_depth_std", spread, batch_size=1, sync_dist=True)
         message = flat_map_message(spread, median, self.cfg.model.min_depth, self.cfg.model.max_depth)
         if message is not None:
             log.warning("step %d: %s", self.global_step, message)

@@ -15,7 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=64)
     p.add_argument("--width", type=int, default=208)
     p.add_argument("--seeds", default="0", help="comma list; repeated only for --repeat tables")
-    p.add_argument("--repeat", default="main", help="comma list of tables run for every seed (the others: first seed only)")
+    p.add_argument("--repeat", default="main",
+                   help="comma list of tables run for every seed (the others: first seed only)")
     p.add_argument("--jobs", type=int, default=1, help="trainings at a time (threads split between them)")
     p.add_argument("--report", help="also write the markdown tables to this file")
 
