@@ -252,6 +252,20 @@ def _collapsed(result: dict, constant_abs_rel: float | None) -> bool:
     return constant_abs_rel is not None and abs(result["test"]["abs_rel"] - constant_abs_rel) < 1e-3
 
 
+def paired_deltas(rows: dict[str, list[dict]], reference: str = "base") -> dict[str, list[tuple[int, float]]]:
+    """Test abs_rel of each row minus the reference row's on the same seed (same data order and
+    initialisation): {label: [(seed, delta), ...]} for the rows that share seeds with it."""
+    ref = {r["seed"]: r["test"]["abs_rel"] for r in rows.get(reference, [])}
+    out: dict[str, list[tuple[int, float]]] = {}
+    for label, rs in rows.items():
+        if label == reference:
+            continue
+        pairs = [(r["seed"], r["test"]["abs_rel"] - ref[r["seed"]]) for r in rs if r["seed"] in ref]
+        if pairs:
+            out[label] = sorted(pairs)
+    return out
+
+
 def format_report(results: list[dict], budget: Budget,
                   constants: dict[str, dict[str, float]] | None = None) -> str:
     """Markdown tables: one per ablation table, rows × (val abs_rel, test metrics, Cov); with
@@ -285,5 +299,8 @@ def format_report(results: list[dict], budget: Budget,
             c = constants[cond]
             lines.append(f"| *constant depth (reference)* | – | – | – | {c['abs_rel']:.4f} | {c['sq_rel']:.4f} | "
                          f"{c['rmse']:.4f} | {c['a1']:.4f} | – | – |")
+        for label, pairs in paired_deltas(rows).items():
+            deltas = ", ".join(f"{d:+.4f} (seed {seed})" for seed, d in pairs)
+            lines.append(f"\n{label} − base, test abs_rel on the same seed: {deltas}")
         lines.append("")
     return "\n".join(lines)

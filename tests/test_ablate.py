@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from physdepth.ablate import ROWS, Budget, format_report, run_ablation, select
+from physdepth.ablate import ROWS, Budget, format_report, paired_deltas, run_ablation, select
 from physdepth.errors import UserError
 
 TOY = Budget(steps=2, height=32, width=96, batch_size=2, sequences=2, frames=5, eval_images=2,
@@ -40,3 +40,17 @@ def test_run_ablation_trains_scores_resumes_and_reports(tmp_path, monkeypatch) -
     assert [p.stat().st_mtime for p in sorted(tmp_path.rglob("result.json"))] == mtimes
     report = format_report(results, TOY, saved["constant"])
     assert "| base | 2 |" in report and " ± " in report and "constant depth (reference)" in report
+
+
+def test_paired_deltas_match_rows_by_seed() -> None:
+    def res(label: str, seed: int, abs_rel: float) -> dict:
+        return {"label": label, "seed": seed, "test": {"abs_rel": abs_rel}}
+    rows = {"base": [res("base", 0, 0.50), res("base", 1, 0.60)],
+            "PhysDepth": [res("PhysDepth", 1, 0.45), res("PhysDepth", 0, 0.52)],
+            "other seed": [res("other seed", 2, 0.1)]}
+    deltas = paired_deltas(rows)
+    assert list(deltas) == ["PhysDepth"]                 # no shared seed: no pair
+    assert [s for s, _ in deltas["PhysDepth"]] == [0, 1]
+    assert deltas["PhysDepth"][0][1] == pytest.approx(0.02)
+    assert deltas["PhysDepth"][1][1] == pytest.approx(-0.15)
+    assert paired_deltas({"PhysDepth": rows["PhysDepth"]}) == {}
