@@ -95,7 +95,13 @@ def test_linear_and_quadratic_use_the_paper_constants_at_reference_mu():
     d, lam = torch.tensor([3.0, 30.0]), torch.tensor(0.4)
     i0 = math.exp(G * 0.4 - 1)
     a, b = LINEAR_AB
-    assert torch.allclose(attenuation_forward(d, MU_REF, lam, G, "linear"), i0 / (a * d + b))
+    # The paper's I0 / (a·d + b) with I0 scaled by b: all three forms start at I(0) = I0.
+    assert torch.allclose(attenuation_forward(d, MU_REF, lam, G, "linear"), i0 * b / (a * d + b))
+    for form in ("exp", "linear", "quadratic"):
+        assert torch.allclose(attenuation_forward(torch.zeros(1), MU_REF, lam, G, form), torch.tensor(i0))
+        # At the untrained lambda = 1, mid radiances invert to depths inside the 80 m range.
+        d_r = rca_depth(torch.tensor([0.3, 0.6]), MU_REF, 1.0, G, form, max_depth=80.0)
+        assert (d_r < 80.0).all() and (d_r > 1.0).all(), form
     a, b, c = QUADRATIC_ABC
     assert torch.allclose(attenuation_forward(d, MU_REF, lam, G, "quadratic"), i0 / (a * d * d + b * d + c))
 

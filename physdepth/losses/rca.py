@@ -3,7 +3,7 @@
 Forward models, all in terms of the optical depth τ = (μ/μ_ref)·d and I0 = exp(gλ − 1):
 
 * ``exp``       (Beer–Lambert, the paper's eq. rca loss r and c)  I = I0·exp(−μ·d)
-* ``linear``    (supp. eq. linear)                                 I = I0 / (a·τ + b)
+* ``linear``    (supp. eq. linear, I0 rescaled by b, see below)      I = I0·b / (a·τ + b)
 * ``quadratic`` (supp. eq. quadratic)                              I = I0 / (a·τ² + b·τ + c)
 
 How μ enters the two ablation forms is our decision (the paper gives them with fixed a, b, c
@@ -11,6 +11,12 @@ only): the distance is scaled by μ/μ_ref, μ_ref = 0.05 m⁻¹ (the default fi
 paper's constants hold exactly at μ = μ_ref, a larger μ means stronger attenuation in every form,
 and the PPM's μ head receives a gradient in all three. For ``exp`` the scaling is the identity
 (μ·d = μ_ref·τ), so one rule covers all forms.
+
+The linear form is the paper's I0 / (a·τ + b) with I0 scaled by b, so that, like the other two,
+it starts at I(0) = I0. As λ (hence I0) is learned per pixel this is the same family of curves,
+but the paper's normalisation puts I(0) at 20·I0: at the untrained λ = 1 every radiance then
+inverts to d_R beyond the depth ceiling, the clamp leaves the RCA term without a gradient, and
+the row trains exactly like +PPM (measured: BENCHMARKS.md, attenuation table).
 
 Inverses (d_R) are computed in the log domain or in a cancellation-free form and clamped to
 (0, max_depth]; no input produces NaN or Inf.
@@ -62,7 +68,7 @@ def attenuation_forward(d: torch.Tensor, mu: torch.Tensor | float, lam: torch.Te
     tau = d * mu / mu_ref
     if form == "linear":
         a, b = LINEAR_AB
-        return i0 / (a * tau + b)
+        return i0 * b / (a * tau + b)
     a, b, c = QUADRATIC_ABC
     return i0 / (a * tau * tau + b * tau + c)
 
@@ -96,7 +102,7 @@ def rca_depth(f_r: torch.Tensor, mu: torch.Tensor | float, lam: torch.Tensor | f
         q = torch.exp(log_q.clamp(max=_LOG_RATIO_MAX))
         if form == "linear":
             a, b = LINEAR_AB
-            tau = (q - b) / a
+            tau = b * (q - 1.0) / a
         else:
             a, b, c = QUADRATIC_ABC
             disc = (b * b + 4 * a * (q - c)).clamp(min=0.0)
