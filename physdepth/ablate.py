@@ -233,6 +233,10 @@ TABLE_TITLES = {
 }
 
 
+# The row each table's other rows are compared with on the same seed.
+TABLE_REFERENCE = {"main": "base", "plugin": "ResNet-18 host alone"}
+
+
 def _stat(values: list[float]) -> str:
     import numpy as np
     values = [v for v in values if v is not None]
@@ -299,8 +303,9 @@ def format_report(results: list[dict], budget: Budget,
             c = constants[cond]
             lines.append(f"| *constant depth (reference)* | – | – | – | {c['abs_rel']:.4f} | {c['sq_rel']:.4f} | "
                          f"{c['rmse']:.4f} | {c['a1']:.4f} | – | – |")
-        for label, pairs in paired_deltas(rows).items():
+        reference = TABLE_REFERENCE.get(table)
+        for label, pairs in (paired_deltas(rows, reference) if reference else {}).items():
             deltas = ", ".join(f"{d:+.4f} (seed {seed})" for seed, d in pairs)
-            lines.append(f"\n{label} − base, test abs_rel on the same seed: {deltas}")
+            lines.append(f"\n{label} − {reference}, test abs_rel on the same seed: {deltas}")
         lines.append("")
     return "\n".join(lines)

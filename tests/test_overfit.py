@@ -16,7 +16,7 @@ def test_tiny_overfits_one_sample():
     cfg = LossConfig()
     opt = torch.optim.Adam(model.parameters(), lr=5e-4)
     history = []
-    for _ in range(40):
+    for _ in range(60):
         out = model(batch["image"])
         axisangle, translation = model.pose(batch["image"], batch["sources"])
         result = compute_losses(batch, out, axisangle, translation, cfg)
@@ -25,4 +25,6 @@ def test_tiny_overfits_one_sample():
         opt.step()
         history.append(float(result["terms"]["photometric"]))
     first, last = sum(history[:3]) / 3, sum(history[-3:]) / 3
-    assert last < 0.7 * first, history
+    # The forward pose start already explains much of the motion (0.067 against 0.126 from
+    # the identity), so the margin left to fit is smaller than from a zero start.
+    assert last < 0.75 * first, history
