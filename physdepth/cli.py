@@ -50,9 +50,11 @@ def _version() -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser, modules = build_parser()
-    # `physdepth` alone runs the main job: `physdepth train` with its defaults.
+    # `physdepth` alone prints the help and exits 0 (like git / pip): a bare command never starts
+    # a long training by surprise; `physdepth train` is the main job.
     if not argv:
-        argv = ["train"]
+        parser.print_help()
+        return 0
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")

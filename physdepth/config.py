@@ -171,13 +171,23 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
     return value
 
 
+# Depths that must be strictly positive: a 0 m floor or cap means log(0) and 1/0 (the depth
+# head's alpha = 1/min_depth, the metrics' log and gt/pred). Checked wherever a config is built.
+_POSITIVE_DEPTHS = {("ModelConfig", "min_depth"), ("ModelConfig", "max_depth"),
+                    ("TrainConfig", "eval_max_depth")}
+
+
 def _update(section: Any, values: dict[str, Any], where: str) -> None:
     hints = get_type_hints(type(section))
     for key, value in values.items():
         if key not in hints:
             known = ", ".join(hints)
             raise ConfigError(f"{where}: unknown key {key!r} (known: {known})")
-        setattr(section, key, _coerce(value, hints[key], f"{where}.{key}"))
+        value = _coerce(value, hints[key], f"{where}.{key}")
+        if (type(section).__name__, key) in _POSITIVE_DEPTHS and not (value > 0 and value < float("inf")):
+            raise ConfigError(f"{where}.{key}={value}: depth must be a positive number of metres "
+                              "(0 gives log(0) and a division by zero)")
+        setattr(section, key, value)
 
 
 def apply_preset(cfg: Config, preset: str) -> Config:

@@ -27,6 +27,43 @@ def _prepare_parent(path: Path) -> None:
         raise UserError(f"{path.parent}: cannot create output folder ({exc.strerror or exc})") from exc
 
 
+def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
+    """Refuse, before any long work, an output folder that can never be written: ``path`` is an
+    existing file (or lies under one), or its nearest existing folder refuses new entries.
+    Raises a one-line UserError naming ``what`` (the option) and the path.
+
+    Nothing is left behind: ``path`` itself is not created; the write probe is a temporary
+    folder in the nearest existing folder, removed at once. Returns ``path`` as a Path.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{what} {path}: is an existing file, expected a folder")
+    _probe_folder(path, f"{what} {path}")
+    return path
+
+
+def check_output_file(path: str | os.PathLike, what: str = "--out") -> Path:
+    """``check_output_dir`` for a file to write: refuses an existing folder at ``path`` and a
+    parent that can never hold it. An existing file at ``path`` may be replaced (atomically)."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{what} {path}: is a folder, expected a file path")
+    _probe_folder(path.parent, f"{what} {path}")
+    return path
+
+
+def _probe_folder(folder: Path, label: str) -> None:
+    existing = folder
+    while not existing.exists() and existing.parent != existing:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(f"{label}: {existing} is a file, not a folder")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".physdepth-probe-", dir=existing))
+    except OSError as exc:
+        raise UserError(f"{label}: cannot write in {existing} ({exc.strerror or exc})") from None
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -84,8 +84,19 @@ class PhysDepthModule(L.LightningModule):
                 own = self.model(image).depth.detach()
                 depth = torch.where(has_gt, depth, own)
             beta = torch.rand(image.shape[0]).mul(self.cfg.data.augment_max_beta).tolist()
-            return torch.stack([attenuate(img, d, b, max_depth=self.cfg.model.max_depth)
+            holes = self.hole_depth()
+            return torch.stack([attenuate(img, d, b, max_depth=holes)
                                 for img, d, b in zip(image, depth, beta)]).clamp(0, 1)
+
+    def hole_depth(self) -> float:
+        """Depth Model B's attenuation gives to holes in the ground truth (sky, beyond the sensor):
+        the cap of the protocol this data is evaluated and studied under (RobotCar 50 m, KITTI
+        80 m, else train.eval_max_depth), as in the study, not the network's model.max_depth."""
+        if getattr(self, "_hole_depth", None) is None:
+            from .data.registry import default_protocol
+            proto = default_protocol(self.cfg.data.spec)
+            self._hole_depth = float(proto.get("max_depth", self.cfg.train.eval_max_depth))
+        return self._hole_depth
 
     def training_step(self, batch: dict, batch_idx: int):
         output = self.model(self._network_input(batch))
@@ -112,15 +123,16 @@ class PhysDepthModule(L.LightningModule):
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         from .eval.metrics import depth_metrics
-        depth = self.model(batch["image"]).depth
-        gt = batch["depth"]
-        if depth.shape[-2:] != gt.shape[-2:]:
-            depth = torch.nn.functional.interpolate(depth, size=gt.shape[-2:], mode="bilinear",
-                                                    align_corners=False)
-        self._val_log_depth.append(depth.detach().float().clamp(min=1e-6).log().flatten().cpu())
+        depths = self.model(batch["image"]).depth
+        # (B, 1, Hg, Wg), or a list of (1, Hg, Wg) where native GT sizes differ (collate_samples)
         values = []
-        for p, g in zip(depth.float().cpu().numpy(), gt.float().cpu().numpy()):
-            m = depth_metrics(p[0], g[0], max_depth=self.cfg.train.eval_max_depth)
+        for depth, gt in zip(depths, batch["depth"]):
+            if depth.shape[-2:] != gt.shape[-2:]:
+                depth = torch.nn.functional.interpolate(depth[None], size=gt.shape[-2:], mode="bilinear",
+                                                        align_corners=False)[0]
+            self._val_log_depth.append(depth.detach().float().clamp(min=1e-6).log().flatten().cpu())
+            m = depth_metrics(depth[0].float().cpu().numpy(), gt[0].float().cpu().numpy(),
+                              max_depth=self.cfg.train.eval_max_depth)
             if m is not None:
                 values.append(m["abs_rel"])
         if values:
@@ -191,7 +203,9 @@ class PhysDepthModule(L.LightningModule):
         except UserError as exc:
             log.warning("no validation set (%s): validation skipped", exc)
             return []
-        return torch.utils.data.DataLoader(dataset, batch_size=d.batch_size, num_workers=0)
+        from .data.triplets import collate_samples  # batches ground truth of mixed native sizes
+        return torch.utils.data.DataLoader(dataset, batch_size=d.batch_size, num_workers=0,
+                                           collate_fn=collate_samples)
 
 
 def _callbacks(cfg: Config, run_dir: Path, progress: bool) -> list:

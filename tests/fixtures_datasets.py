@@ -103,6 +103,25 @@ def make_kitti(root: str | Path, size: tuple[int, int] = (128, 40), calib_size: 
     return root
 
 
+# Monodepth2's Eigen test split spans 375×1242, 375×1241, 376×1241 and 370×1226 (w, h below):
+# the test frames of make_kitti_mixed_sizes are stored at these sizes, scaled down ~10×.
+KITTI_MIXED_SIZES = {1: (128, 40), 3: (127, 41), 5: (126, 39)}
+
+
+def make_kitti_mixed_sizes(root: str | Path) -> Path:
+    """make_kitti, with the left test images and their gt_depths.npz maps at the different native
+    sizes of KITTI_MIXED_SIZES (one frame per size), as in the real Eigen test split."""
+    root = make_kitti(root)
+    drive = root / KITTI_DATE / KITTI_DRIVE
+    maps = np.empty(len(KITTI_TEST), dtype=object)
+    for i, f in enumerate(KITTI_TEST):
+        w, h = KITTI_MIXED_SIZES[f]
+        _save(drive / "image_02" / "data" / f"{f:010d}.png", frame_image(h, w, f, KITTI_TAG["image_02"]))
+        maps[i] = gt_pattern(h, w, f)
+    np.savez_compressed(root / "splits" / "gt_depths.npz", data=maps)
+    return root
+
+
 # --- RobotCar ------------------------------------------------------------------------------
 RC_SCENE = "2014-12-16-18-44-24"
 RC_T0 = 1418756721000000

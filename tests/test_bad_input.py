@@ -454,7 +454,78 @@ CHECKPOINT_CASES = [
          ("gone.ckpt", "checkpoint not found")),
 ]
 
-CORPUS = IMAGE_CASES + DEPTH_CASES + SPLIT_CASES + INTRINSICS_CASES + CONFIG_CASES + CHECKPOINT_CASES
+# --- values that are of the right type but meaningless (a 0 m depth floor: log(0), 1/0)
+VALUE_CASES = [
+    Case("value-model-min-depth-zero", "value", lambda c: _train_config(c, None, ("model.min_depth=0",)), 2,
+         ("model.min_depth=0.0", "positive number of metres")),
+    Case("value-config-file-min-depth-zero", "value", lambda c: _train_config(c, "model:\n  min_depth: 0\n"), 2,
+         ("cfg.yaml", "model.min_depth=0.0", "positive")),
+    Case("value-eval-max-depth-negative", "value", lambda c: _train_config(c, None, ("train.eval_max_depth=-1",)), 2,
+         ("train.eval_max_depth=-1.0", "positive")),
+    Case("value-evaluate-min-depth-zero", "value",
+         lambda c: _evaluate(c, f"folder:{c.folder_data}", ("--min-depth", "0")), 2,
+         ("depth range", "0 < min depth")),
+]
+
+
+# --- output paths that can never be written: refused before any long work, nothing written
+def _blocker(ctx: Ctx) -> Path:
+    """An existing regular file where a command is told to write a folder."""
+    p = ctx.tmp / "blocker"
+    p.write_text("keep me\n")
+    return p
+
+
+def _only_blocker_left(ctx: Ctx) -> None:
+    assert (ctx.tmp / "blocker").read_text() == "keep me\n"
+    assert sorted(p.name for p in ctx.tmp.iterdir()) == ["blocker"]
+
+
+def _nothing_written(ctx: Ctx) -> None:
+    assert not any(ctx.tmp.iterdir()), sorted(ctx.tmp.iterdir())
+
+
+UNWRITABLE = Path("/sys/physdepth-test-out")  # EPERM / EROFS / EACCES, even for root
+_no_sys = pytest.mark.skipif(not Path("/sys").is_dir(), reason="needs an unwritable /sys")
+
+
+def _train_out(out: Callable[[Ctx], Path]) -> Callable[[Ctx], list[str]]:
+    return lambda c: ["train", "--out", str(out(c)), "--max-steps", "1", "--no-eval", *SMALL]
+
+
+OUTPUT_CASES = [
+    Case("out-train-existing-file", "output", _train_out(_blocker), 2,
+         ("--out", "blocker", "is an existing file"), check=_only_blocker_left),
+    Case("out-train-under-a-file", "output", _train_out(lambda c: _blocker(c) / "run"), 2,
+         ("blocker is a file, not a folder",), check=_only_blocker_left),
+    Case("out-train-unwritable", "output", _train_out(lambda c: UNWRITABLE / "run"), 2,
+         ("--out", "cannot write in /sys"), check=_nothing_written),
+    Case("out-synth-existing-file", "output",
+         lambda c: ["synth", "--out", str(_blocker(c)), "--sequences", "1", "--frames", "3", "--no-progress"], 2,
+         ("--out", "is an existing file"), check=_only_blocker_left),
+    Case("out-synth-unwritable", "output",
+         lambda c: ["synth", "--out", str(UNWRITABLE), "--sequences", "1", "--frames", "3", "--no-progress"], 2,
+         ("cannot write in /sys",), check=_nothing_written),
+    Case("out-export-under-a-file", "output",
+         lambda c: ["export", "--checkpoint", str(c.run), "--out", str(_blocker(c) / "m.onnx")], 2,
+         ("--out", "blocker is a file, not a folder"), check=_only_blocker_left),
+    Case("out-export-is-a-folder", "output",
+         lambda c: (c.tmp / "m.onnx").mkdir() or ["export", "--checkpoint", str(c.run), "--out", str(c.tmp / "m.onnx")],
+         2, ("m.onnx", "is a folder")),
+    Case("out-export-unwritable", "output",
+         lambda c: ["export", "--checkpoint", str(c.run), "--out", str(UNWRITABLE / "m.onnx")], 2,
+         ("cannot write in /sys",), check=_nothing_written),
+    Case("out-ablate-existing-file", "output",
+         lambda c: ["ablate", "--out", str(_blocker(c)), "--rows", "main", "--steps", "1"], 2,
+         ("--out", "is an existing file"), check=_only_blocker_left),
+    Case("out-ablate-report-under-a-file", "output",
+         lambda c: ["ablate", "--out", str(c.tmp / "abl"), "--rows", "main", "--steps", "1",
+                    "--report", str(_blocker(c) / "r.md")], 2,
+         ("--report", "blocker is a file, not a folder"), check=_only_blocker_left),
+]
+
+CORPUS = (IMAGE_CASES + DEPTH_CASES + SPLIT_CASES + INTRINSICS_CASES + CONFIG_CASES + CHECKPOINT_CASES
+          + VALUE_CASES + OUTPUT_CASES)
 
 
 def _files_under(path: Path) -> list[Path]:
@@ -470,7 +541,8 @@ def _no_model_outputs(path: Path) -> list[Path]:
             if p.suffix in (".ckpt", ".safetensors", ".npy", ".png", ".ply", ".json")]
 
 
-@pytest.mark.parametrize("case", CORPUS, ids=[c.id for c in CORPUS])
+@pytest.mark.parametrize("case", [pytest.param(c, marks=_no_sys) if "unwritable" in c.id else c
+                                  for c in CORPUS], ids=[c.id for c in CORPUS])
 def test_bad_input(case: Case, run_dir, folder_data, tmp_path, capsys):
     ctx = Ctx(tmp_path, run_dir, folder_data)
     argv = case.build(ctx)
@@ -497,7 +569,8 @@ def test_bad_input(case: Case, run_dir, folder_data, tmp_path, capsys):
 def test_corpus_size_and_coverage():
     """The corpus has at least 25 distinct cases and covers every category of the issue."""
     assert len({c.id for c in CORPUS}) == len(CORPUS) >= 25
-    assert {c.category for c in CORPUS} == {"image", "depth", "split", "intrinsics", "config", "checkpoint"}
+    assert {c.category for c in CORPUS} == {"image", "depth", "split", "intrinsics", "config", "checkpoint",
+                                            "value", "output"}
     assert sum(c.expect == 0 for c in CORPUS) >= 5 and sum(c.expect == 2 for c in CORPUS) >= 20
 
 
@@ -516,3 +589,25 @@ def test_clean_depth_refuses_wrong_rank():
     from physdepth.errors import DataError
     with pytest.raises(DataError, match="gt.npy: ground truth depth must be 2-D"):
         clean_depth(np.zeros((2, 3, 4)), "gt.npy")
+
+
+def test_model_b_fills_holes_at_the_study_cap_not_the_network_range(tmp_path, monkeypatch):
+    """Model B (data.augment_attenuation) gives holes in the ground truth the depth the study gives
+    them: the data's protocol cap (RobotCar 50 m), not model.max_depth (80 m)."""
+    import physdepth.study as study
+    from physdepth.config import Config, apply_overrides
+    from physdepth.train import PhysDepthModule
+
+    root = make_robotcar(tmp_path / "rc")
+    cfg = apply_overrides(Config(), [f"data.spec=robotcar:{root}", "data.augment_attenuation=true",
+                                     "data.height=64", "data.width=128", "model.max_depth=80"])
+    module = PhysDepthModule(cfg.to_dict())
+    seen: list[float] = []
+    real = study.attenuate
+    monkeypatch.setattr(study, "attenuate",
+                        lambda img, d, b, max_depth: seen.append(max_depth) or real(img, d, b, max_depth=max_depth))
+    depth = torch.full((2, 1, 64, 128), 5.0)
+    depth[:, :, :8] = 0.0                                   # a band of holes (sky)
+    batch = {"image": torch.rand(2, 3, 64, 128), "depth": depth, "has_depth": torch.tensor([True, True])}
+    out = module._network_input(batch)
+    assert seen == [50.0, 50.0] and out.shape == (2, 3, 64, 128)

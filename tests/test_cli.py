@@ -88,6 +88,17 @@ def test_predict_images_folder_and_video(run_dir, tmp_path, capsys):
     assert "depth is" in capsys.readouterr().out
 
 
+def test_bare_command_prints_help_and_exits_0(tmp_path, monkeypatch, capsys):
+    """`physdepth` alone prints the help (like git / pip), it does not start a training."""
+    import physdepth.train as train_mod
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(train_mod, "fit", lambda *a, **k: pytest.fail("a bare `physdepth` started training"))
+    assert main([]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: physdepth") and "train" in out and "evaluate" in out
+    assert not any(tmp_path.iterdir())                  # nothing written (no runs/physdepth)
+
+
 @pytest.mark.parametrize("argv, needle", [
     (["train", "--preset", "huge"], "unknown preset 'huge'"),
     (["train", "--data", "mars:rocks"], "unknown data kind 'mars'"),

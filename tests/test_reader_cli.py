@@ -1,27 +1,155 @@
-"""Train 2 steps and evaluate on each real-dataset fixture through the CLI (`--data kind:DIR`)."""
+"""Train 2 steps and evaluate on each real-dataset fixture through the CLI (`--data kind:DIR`).
+
+The protocol each dataset documents (KITTI: Garg crop, 80 m; RobotCar: 50 m; nuScenes: 80 m) must
+reach `evaluate`, and the metrics it reports must equal an independent NumPy computation of the
+Eigen metrics from the same predictions and ground truth.
+"""
+import importlib
 import json
 
+import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
-from fixtures_datasets import make_kitti, make_nuscenes, make_robotcar
+from fixtures_datasets import (KITTI_MIXED_SIZES, KITTI_TEST, gt_pattern, make_kitti,
+                               make_kitti_mixed_sizes, make_nuscenes, make_robotcar)
 from physdepth.cli import main
 
+evaluate_mod = importlib.import_module("physdepth.eval.evaluate")  # physdepth.eval.evaluate is also a function
 MAKERS = {"kitti": make_kitti, "robotcar": make_robotcar, "nuscenes": make_nuscenes}
+# What each reader documents as its evaluation protocol (min_depth 1e-3 m and median scaling for all).
+EXPECTED_PROTOCOL = {"kitti": dict(crop="garg", max_depth=80.0), "robotcar": dict(crop=None, max_depth=50.0),
+                     "nuscenes": dict(crop=None, max_depth=80.0)}
+GARG = (0.40810811, 0.99189189, 0.03594771, 0.96405229)   # Monodepth2's evaluate_depth.py
+
+
+def reference_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float, max_depth: float,
+                      crop: str | None) -> dict:
+    """Monodepth2's evaluation of one image, written out in NumPy (float64)."""
+    pred, gt = pred.astype(np.float64), gt.astype(np.float64)
+    mask = (gt > min_depth) & (gt < max_depth)
+    if crop == "garg":
+        h, w = gt.shape
+        box = np.array([GARG[0] * h, GARG[1] * h, GARG[2] * w, GARG[3] * w]).astype(np.int32)
+        cropped = np.zeros_like(mask)
+        cropped[box[0]:box[1], box[2]:box[3]] = True
+        mask &= cropped
+    p, g = pred[mask], gt[mask]
+    p = np.clip(p * np.median(g) / np.median(p), min_depth, max_depth)
+    thresh = np.maximum(g / p, p / g)
+    return {"abs_rel": np.mean(np.abs(g - p) / g), "sq_rel": np.mean((g - p) ** 2 / g),
+            "rmse": np.sqrt(np.mean((g - p) ** 2)), "rmse_log": np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)),
+            "a1": np.mean(thresh < 1.25), "a2": np.mean(thresh < 1.25 ** 2), "a3": np.mean(thresh < 1.25 ** 3),
+            "n_valid": int(mask.sum())}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """kind -> (data root, run dir), each trained 2 steps through the CLI on first use."""
+    cache = {}
+
+    def get(kind):
+        if kind not in cache:
+            torch.set_num_threads(1)
+            tmp = tmp_path_factory.mktemp(kind)
+            root = MAKERS[kind](tmp / kind)
+            run = tmp / "run"
+            assert main(["train", "--data", f"{kind}:{root}", "--max-steps", "2", "--height", "64",
+                         "--width", "128", "--batch-size", "1", "--out", str(run), "--no-eval",
+                         "--no-progress", "data.num_workers=0", "train.checkpoint_every=2",
+                         "data.val_samples=1"]) == 0
+            ckpt = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+            assert ckpt["global_step"] == 2
+            cache[kind] = root, run
+        return cache[kind]
+    return get
+
+
+def _evaluate_cli(spec, run, out, monkeypatch, extra=()):
+    """`physdepth evaluate` at its default batch size; returns (JSON result, the Protocol and the
+    dataset evaluate() was called with)."""
+    seen = {}
+    real = evaluate_mod.evaluate
+
+    def spy(predict_fn, dataset, protocol=None, **kwargs):
+        seen.update(protocol=protocol, dataset=dataset, kwargs=kwargs)
+        return real(predict_fn, dataset, protocol, **kwargs)
+
+    monkeypatch.setattr(evaluate_mod, "evaluate", spy)
+    assert main(["evaluate", "--checkpoint", str(run), "--data", spec, "--json", str(out),
+                 "--no-progress", *extra]) == 0
+    return json.loads(out.read_text()), seen
+
+
+def _check_against_reference(result, dataset, run, protocol):
+    """Every per-image row and the means equal the NumPy reference on the same predictions."""
+    from physdepth.inference import load
+    predictor = load(run)
+    rows = {r["name"]: r for r in result["per_image"]}
+    assert len(rows) == result["count"] == len(dataset)
+    refs = []
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        gt = sample["depth"][0].numpy()
+        pred = predictor(sample["image"][None])                              # (1, 1, H, W) at model size
+        pred = F.interpolate(pred, size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
+        ref = reference_metrics(pred, gt, protocol.min_depth, protocol.max_depth, protocol.crop)
+        row = rows[sample["name"]]
+        assert row["n_valid"] == ref["n_valid"] > 0
+        for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"):
+            assert row[k] == pytest.approx(ref[k], rel=1e-4, abs=1e-6), (sample["name"], k)
+        refs.append(ref)
+    for k in ("abs_rel", "rmse", "a1"):
+        assert result["mean"][k] == pytest.approx(np.mean([r[k] for r in refs]), rel=1e-4, abs=1e-6)
 
 
 @pytest.mark.parametrize("kind", sorted(MAKERS))
-def test_train_two_steps_and_evaluate(kind, tmp_path):
-    torch.set_num_threads(1)
-    root = MAKERS[kind](tmp_path / kind)
-    run = tmp_path / "run"
-    assert main(["train", "--data", f"{kind}:{root}", "--max-steps", "2", "--height", "64", "--width", "128",
-                 "--batch-size", "1", "--out", str(run), "--no-eval", "--no-progress",
-                 "data.num_workers=0", "train.checkpoint_every=2", "data.val_samples=1"]) == 0
-    ckpt = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
-    assert ckpt["global_step"] == 2
-    out = tmp_path / "eval.json"
-    assert main(["evaluate", "--checkpoint", str(run), "--data", f"{kind}:{root}", "--json", str(out),
-                 "--batch-size", "1", "--no-progress"]) == 0
-    result = json.loads(out.read_text())
-    assert result["count"] >= 1 and result["mean"]["abs_rel"] >= 0
+def test_train_two_steps_and_evaluate(kind, runs, tmp_path, monkeypatch):
+    root, run = runs(kind)
+    result, seen = _evaluate_cli(f"{kind}:{root}", run, tmp_path / "eval.json", monkeypatch)
+    protocol = seen["protocol"]
+    expected = EXPECTED_PROTOCOL[kind]
+    assert (protocol.crop, protocol.max_depth) == (expected["crop"], expected["max_depth"])
+    assert protocol.min_depth == 1e-3 and protocol.median_scaling
+    assert result["protocol"]["crop"] == expected["crop"] and result["protocol"]["max_depth"] == expected["max_depth"]
+    _check_against_reference(result, seen["dataset"], run, protocol)
+
+
+def test_evaluate_batches_kitti_ground_truth_of_mixed_sizes(runs, tmp_path, monkeypatch):
+    """Eigen test maps of different native sizes (375×1242 … 370×1226, scaled) are evaluated at
+    the default batch size (4: all three test images in one batch), each at its own size."""
+    _, run = runs("kitti")
+    root = make_kitti_mixed_sizes(tmp_path / "kitti_mixed")
+    result, seen = _evaluate_cli(f"kitti:{root}", run, tmp_path / "eval.json", monkeypatch)
+    assert seen["kwargs"]["batch_size"] == 4 and result["count"] == len(KITTI_TEST) == 3
+    dataset = seen["dataset"]
+    for i, frame in enumerate(KITTI_TEST):
+        w, h = KITTI_MIXED_SIZES[frame]
+        gt = dataset[i]["depth"][0].numpy()
+        assert gt.shape == (h, w)                                  # native size kept
+        np.testing.assert_array_equal(gt, gt_pattern(h, w, frame))
+    _check_against_reference(result, dataset, run, seen["protocol"])
+
+
+def test_library_evaluate_and_study_batch_mixed_sizes(tmp_path):
+    """The library functions batch mixed-size ground truth by default too."""
+    from physdepth.data.kitti import KittiDataset
+    from physdepth.eval.evaluate import Protocol, evaluate
+    from physdepth.study import attenuation_study
+    root = make_kitti_mixed_sizes(tmp_path / "k")
+    data = KittiDataset(root, "test", 64, 128, with_sources=False)
+    calls = []
+
+    def constant(images):
+        calls.append(images.shape[0])
+        return torch.full((images.shape[0], 1, *images.shape[-2:]), 7.0)
+
+    result = evaluate(constant, data, Protocol(crop="garg"), progress=False)
+    assert result.count == 3 and calls == [3]          # one batch of three mixed-size maps
+    assert sorted(r["n_valid"] for r in result.per_image) == sorted(
+        reference_metrics(np.full((h, w), 7.0), gt_pattern(h, w, f), 1e-3, 80.0, "garg")["n_valid"]
+        for f, (w, h) in KITTI_MIXED_SIZES.items())
+    study = attenuation_study({"const": constant}, data, betas=[0.0, 0.02], protocol=Protocol(crop="garg"),
+                              progress=False)
+    assert len(study.models["const"].images) == 3

@@ -23,7 +23,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..ablate import Budget, format_report, run_ablation, select
-    from ..io import atomic_open
+    from ..io import atomic_open, check_output_dir, check_output_file
+    check_output_dir(args.out, "--out")  # before any training
+    if args.report:
+        check_output_file(args.report, "--report")
     try:
         seeds = tuple(int(s) for s in args.seeds.split(","))
     except ValueError:

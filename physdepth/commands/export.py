@@ -21,6 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..export import export_onnx
+    from ..io import check_output_file
+    check_output_file(args.out, "--out")  # before loading and tracing the model
     for flag in ("height", "width"):
         value = getattr(args, flag)
         if value is not None and value < 1:

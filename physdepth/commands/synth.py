@@ -23,6 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Render and write; prints where the data went. User errors raise UserError."""
+    from ..io import check_output_dir
+    check_output_dir(args.out, "--out")  # before any rendering
     root = write_synthetic(args.out, condition=args.condition, sequences=args.sequences,
                            frames=args.frames, width=args.width, height=args.height, seed=args.seed,
                            splits=tuple(args.splits), progress=not args.no_progress)

@@ -71,8 +71,9 @@ def validate(cfg: Config) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..train import fit
+    from ..io import check_output_dir
     cfg = config_from_args(args)
-    run_dir = Path(args.out)
+    run_dir = check_output_dir(args.out, "--out")
     ckpts = run_dir / "checkpoints"
     if not args.resume and ckpts.is_dir() and any(ckpts.iterdir()):
         raise UserError(f"{run_dir}: already holds checkpoints; pass --resume to continue it or choose another --out")

@@ -198,6 +198,8 @@ def collate_samples(batch: list[dict]) -> dict:
     """Default collate, except that ground-truth maps of different sizes (KITTI's dates differ
     by a few pixels) stay a list of (1, Hg, Wg) tensors instead of failing to stack."""
     from torch.utils.data import default_collate
+    if not all(isinstance(s, dict) and "depth" in s for s in batch):
+        return default_collate(batch)
     shapes = {tuple(s["depth"].shape) for s in batch}
     if len(shapes) == 1:
         return default_collate(batch)

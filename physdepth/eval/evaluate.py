@@ -36,8 +36,9 @@ class Protocol:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.min_depth) and math.isfinite(self.max_depth)
-                and 0 <= self.min_depth < self.max_depth):
-            raise UserError(f"depth range: need 0 <= min depth < max depth, got "
+                and 0 < self.min_depth < self.max_depth):
+            # min depth 0: predictions clipped to 0 give log(0) and a division by zero
+            raise UserError(f"depth range: need 0 < min depth < max depth, got "
                             f"{self.min_depth} and {self.max_depth}")
         if self.crop in ("", "none", "None"):
             self.crop = None
@@ -163,13 +164,18 @@ def run_predictor(predict_fn: PredictFn, images: torch.Tensor, name: str | None 
 
 def as_loader(data: Any, batch_size: int) -> Iterable[dict]:
     """A DataLoader (or any iterable of collated batches) as is; a map-style dataset is wrapped
-    in a sequential DataLoader with torch's default collate."""
+    in a sequential DataLoader whose collate keeps ground truth of different sizes as a list
+    (``physdepth.data.triplets.collate_samples``: KITTI's Eigen test maps span 375×1242 …
+    370×1226), so mixed-size data batches at any batch size; images are all at the model's
+    input size and stack as usual."""
     if isinstance(data, DataLoader):
         return data
     if hasattr(data, "__getitem__") and hasattr(data, "__len__"):
         if batch_size < 1:
             raise UserError(f"batch size must be >= 1, got {batch_size}")
-        return DataLoader(data, batch_size=batch_size, shuffle=False, num_workers=0)
+        from ..data.triplets import collate_samples
+        return DataLoader(data, batch_size=batch_size, shuffle=False, num_workers=0,
+                          collate_fn=collate_samples)
     if isinstance(data, Iterable):
         return data
     raise UserError(f"evaluate: expected a dataset or a data loader, got {type(data).__name__}")
@@ -227,7 +233,8 @@ def _collated(loader: Iterable[dict]) -> Iterable[dict]:
             return
         except RuntimeError as exc:
             if "stack expects each tensor to be equal size" in str(exc):
-                raise UserError("evaluate: samples in one batch differ in size; use batch size 1") from exc
+                raise UserError("evaluate: images in one batch differ in size (a loader whose "
+                                "dataset does not resize them); use batch size 1") from exc
             raise
         yield batch
 

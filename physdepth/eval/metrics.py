@@ -99,8 +99,9 @@ def _errors(pred: torch.Tensor, gt: torch.Tensor, min_depth: float, max_depth: f
 
 
 def _check_range(min_depth: float, max_depth: float) -> None:
-    if not (np.isfinite(min_depth) and np.isfinite(max_depth) and 0 <= min_depth < max_depth):
-        raise UserError(f"depth range: need 0 <= min_depth < max_depth, got {min_depth} and {max_depth}")
+    # min_depth = 0 would clip predictions to 0: log(0) and gt / 0 in the metrics.
+    if not (np.isfinite(min_depth) and np.isfinite(max_depth) and 0 < min_depth < max_depth):
+        raise UserError(f"depth range: need 0 < min_depth < max_depth, got {min_depth} and {max_depth}")
 
 
 def depth_metrics_many(preds: Any, gt: Any, min_depth: float = 1e-3, max_depth: float = 80.0,
