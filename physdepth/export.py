@@ -22,7 +22,7 @@ from torch import nn
 
 from .config import Config, ConfigError, config_from_dict
 from .errors import UserError
-from .inference import PredictorBase, run_at_size
+from .predictor_base import PredictorBase, run_at_size
 
 log = logging.getLogger(__name__)
 
@@ -280,11 +280,19 @@ class OnnxPredictor(PredictorBase):
     """
 
     def __init__(self, path: str | Path, threads: int | None = None,
-                 providers: list[str] | None = None):
+                 providers: list[str] | None = None, device: str = "cpu"):
         path = Path(path)
         if not path.is_file():
             raise UserError(f"{path}: ONNX model not found")
         self.path = path
+        if providers is None and str(device).startswith("cuda"):
+            import onnxruntime as ort
+            if "CUDAExecutionProvider" not in ort.get_available_providers():
+                raise UserError(f"{path}: device {device}: this onnxruntime has no CUDA provider "
+                                "(install onnxruntime-gpu, or use --device cpu)")
+            providers = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+        elif providers is None:
+            providers = ["CPUExecutionProvider"]
         self.runner = _SessionRunner(path, threads or torch.get_num_threads(), providers)
         meta = self.runner.session.get_modelmeta().custom_metadata_map
         if META_CONFIG not in meta or META_SIZE not in meta:
@@ -299,7 +307,8 @@ class OnnxPredictor(PredictorBase):
             raise UserError(f"{path}: unreadable PhysDepth metadata ({exc})") from None
         self.input_size = (int(h), int(w))
         self.name = meta.get(META_NAME) or path.stem
-        self.device = "cpu"
+        self.device = "cuda" if "CUDAExecutionProvider" in providers else "cpu"
+        self.precision = "fp32"
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         return run_at_size(self.runner, images.to("cpu", torch.float32), self.input_size).float()

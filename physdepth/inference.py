@@ -2,70 +2,58 @@
 
 A Predictor is also a plain callable images (B,3,H,W) in [0,1] → depth (B,1,H,W) metres, which
 is what evaluation and the attenuation study take.
+
+    predictor = physdepth.load("runs/physdepth", device="auto", precision="bf16")
+
+``device``: ``cpu``, ``cuda`` (``cuda:N``) or ``auto`` (CUDA when available). ``precision``:
+``fp32``, ``bf16`` or ``fp16``, run under ``torch.autocast`` (on the CPU too; fp16 on the CPU
+works but is slow). Outputs are always float32.
 """
 from __future__ import annotations
 
+from contextlib import nullcontext
 from pathlib import Path
 
-import numpy as np
 import torch
-import torch.nn.functional as F
 
 from .errors import UserError
+from .predictor_base import PredictorBase, _as_batch, resize_back, resize_to, run_at_size
+
+__all__ = ["Predictor", "PhysicsPredictor", "PredictorBase", "load", "resolve_device",
+           "check_precision", "run_at_size", "PRECISIONS", "DEVICES"]
+
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+DEVICES = ("auto", "cpu", "cuda")
 
 
-def _as_batch(image) -> tuple[torch.Tensor, bool]:
-    """numpy (H,W,3) uint8/float, PIL image, or tensor (3,H,W)/(B,3,H,W) → (B,3,H,W) float."""
-    single = True
-    if hasattr(image, "convert") and not isinstance(image, (np.ndarray, torch.Tensor)):
-        image = np.asarray(image.convert("RGB"))
-    if isinstance(image, np.ndarray):
-        if image.ndim == 2:
-            image = np.repeat(image[..., None], 3, axis=2)
-        if image.ndim != 3 or image.shape[2] not in (3, 4):
-            raise UserError(f"image: expected (H, W, 3) array, got shape {image.shape}")
-        scale = 255.0 if image.dtype == np.uint8 else (65535.0 if image.dtype == np.uint16 else 1.0)
-        image = torch.from_numpy(np.ascontiguousarray(image[..., :3], dtype=np.float32) / scale)
-        image = image.permute(2, 0, 1)
-    if not isinstance(image, torch.Tensor):
-        raise UserError(f"image: unsupported type {type(image).__name__}")
-    if image.ndim == 4:
-        single = False
-    elif image.ndim == 3:
-        image = image[None]
-    else:
-        raise UserError(f"image: expected 3 or 4 dimensions, got shape {tuple(image.shape)}")
-    if image.shape[1] != 3:
-        raise UserError(f"image: expected 3 channels, got {image.shape[1]}")
-    return image.float().clamp(0, 1), single
+def resolve_device(device: str | torch.device | None) -> str:
+    """``auto`` → ``cuda`` when a CUDA GPU is visible, else ``cpu``; ``cuda`` without a GPU is
+    refused with a UserError (one line)."""
+    name = str(device if device is not None else "cpu").strip().lower()
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cpu":
+        return "cpu"
+    if name == "cuda" or name.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise UserError(f"device {name!r}: no CUDA GPU is available here "
+                            "(torch.cuda.is_available() is False); use --device cpu or auto")
+        if ":" in name:
+            try:
+                index = int(name.split(":", 1)[1])
+            except ValueError:
+                raise UserError(f"device {name!r}: expected cuda or cuda:N") from None
+            if not 0 <= index < torch.cuda.device_count():
+                raise UserError(f"device {name!r}: only {torch.cuda.device_count()} CUDA device(s)")
+        return name
+    raise UserError(f"device {name!r}: expected one of cpu, cuda, cuda:N, auto")
 
 
-def run_at_size(run, images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Run `run` (images at `size` → depth) on images of any size: the images are resized to
-    `size` (antialiased) and the depth back to the images' own size (bilinear)."""
-    own = tuple(images.shape[-2:])
-    if own != tuple(size):
-        images = F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=True)
-    depth = run(images)
-    if own != tuple(size):
-        depth = F.interpolate(depth, size=own, mode="bilinear", align_corners=False)
-    return depth
-
-
-class PredictorBase:
-    """What every predictor offers: `__call__` on batches, `predict` on one image, `name`,
-    `input_size` (H, W) and `metric`."""
-
-    input_size: tuple[int, int]
-
-    def __call__(self, images: torch.Tensor) -> torch.Tensor:  # pragma: no cover - interface
-        raise NotImplementedError
-
-    def predict(self, image) -> np.ndarray:
-        """Depth in metres (H, W) float32 for one image (numpy, PIL or tensor); a batch gives (B, H, W)."""
-        batch, single = _as_batch(image)
-        depth = self(batch)[:, 0].numpy()
-        return depth[0] if single else depth
+def check_precision(precision: str | None) -> str:
+    name = str(precision or "fp32").strip().lower()
+    if name not in PRECISIONS:
+        raise UserError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    return name
 
 
 class Predictor(PredictorBase):
@@ -77,37 +65,96 @@ class Predictor(PredictorBase):
     (up to scale: use median scaling against ground truth).
     """
 
-    def __init__(self, model: torch.nn.Module, cfg, name: str = "physdepth", device: str = "cpu"):
-        self.model = model.to(device).eval()
+    def __init__(self, model: torch.nn.Module, cfg, name: str = "physdepth", device: str = "cpu",
+                 precision: str = "fp32"):
+        self.device = resolve_device(device)
+        self.precision = check_precision(precision)
+        self.model = model.to(self.device).eval()
         self.cfg = cfg
         self.name = name
-        self.device = device
         self.input_size = (cfg.data.height, cfg.data.width)
         self.metric = cfg.loss.velocity > 0
 
-    @torch.inference_mode()
+    # ------------------------------------------------------------------ running the network
+    def _autocast(self):
+        if self.precision == "fp32":
+            return nullcontext()
+        device_type = "cuda" if self.device.startswith("cuda") else "cpu"
+        return torch.autocast(device_type, dtype=PRECISIONS[self.precision])
+
+    def _forward(self, images: torch.Tensor):
+        """The model's output at the training size for images (B,3,H,W) of any size."""
+        with torch.inference_mode(), self._autocast():
+            return self.model(resize_to(images.to(self.device, torch.float32), self.input_size))
+
+    @property
+    def has_physics(self) -> bool:
+        """Whether the model has a Physical Prior Module (so its output carries d_R)."""
+        return getattr(self.model, "ppm", None) is not None
+
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
-        images = images.to(self.device, torch.float32)
-        return run_at_size(lambda x: self.model(x).depth, images, self.input_size).float().cpu()
+        own = tuple(images.shape[-2:])
+        return resize_back(self._forward(images).depth.float(), own).cpu()
+
+    def depth_and_physics(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(depth, d_R), both (B,1,H,W) float32 at the images' own size, from one forward pass;
+        d_R is None for a model without a PPM."""
+        own = tuple(images.shape[-2:])
+        out = self._forward(images)
+        d_r = None if out.d_r is None else resize_back(out.d_r.float(), own).cpu()
+        return resize_back(out.depth.float(), own).cpu(), d_r
 
     def full_output(self, image):
         """The model's whole typed output (depth, scales, PPM maps) at the training size."""
         batch, _ = _as_batch(image)
-        batch = F.interpolate(batch, size=self.input_size, mode="bilinear", align_corners=False)
-        with torch.inference_mode():
-            return self.model(batch.to(self.device))
+        return self._forward(batch)
+
+    def physics_predictor(self) -> PhysicsPredictor:
+        """The PPM's physical depth d_R as a predictor: images (B,3,H,W) → d_R (B,1,H,W) metres,
+        resized like depth, with the same `input_size`; `name` is ``"<name> d_R"`` and `metric`
+        is True (d_R comes from the Beer–Lambert law in metres). Raises UserError when the model
+        has no PPM."""
+        if not self.has_physics:
+            raise UserError(f"model {self.name}: has no Physical Prior Module, so no d_R map "
+                            "(trained with model.use_ppm=false or a host without the plug-in)")
+        return PhysicsPredictor(self)
 
 
-def load(path: str | Path, device: str = "cpu") -> Predictor:
+class PhysicsPredictor(PredictorBase):
+    """d_R of a Predictor's PPM with the PredictorBase interface (see Predictor.physics_predictor)."""
+
+    def __init__(self, parent: Predictor):
+        self.parent = parent
+        self.name = f"{parent.name} d_R"
+        self.input_size = parent.input_size
+        self.metric = True
+        self.device = parent.device
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor:
+        _, d_r = self.parent.depth_and_physics(images)
+        if d_r is None:
+            raise UserError(f"model {self.parent.name}: its output carries no d_R map")
+        return d_r
+
+
+def load(path: str | Path, device: str = "cpu", precision: str = "fp32") -> PredictorBase:
     """Load a trained model from a run directory, a `.safetensors` / `.ckpt` file, or an
-    exported `.onnx` file (run with ONNX Runtime)."""
+    exported `.onnx` file (run with ONNX Runtime).
+
+    device: ``cpu`` (default), ``cuda`` / ``cuda:N`` or ``auto``; precision: ``fp32``, ``bf16``
+    or ``fp16`` (autocast). ONNX models run in fp32."""
     path = Path(path)
+    device = resolve_device(device)
+    precision = check_precision(precision)
     if path.suffix == ".onnx":
+        if precision != "fp32":
+            raise UserError(f"{path}: ONNX models run in fp32 (precision {precision} is for "
+                            "PyTorch checkpoints)")
         from .export import OnnxPredictor
-        return OnnxPredictor(path)
+        return OnnxPredictor(path, device=device)
     from .checkpoint import load_model
     model, cfg = load_model(path)
     name = path.parent.name if path.name in ("model.safetensors", "last.ckpt") else path.stem
     if path.is_dir():
         name = path.name
-    return Predictor(model, cfg, name=name, device=device)
+    return Predictor(model, cfg, name=name, device=device, precision=precision)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -27,56 +27,72 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fov", type=float, default=60.0, help="horizontal field of view in degrees when "
                    "--intrinsics is not given (default 60)")
     p.add_argument("--every", type=int, default=1, help="video: predict every N-th frame")
+    p.add_argument("--video-out", default="side-by-side", choices=["side-by-side", "depth", "none"],
+                   help="video inputs: also write OUT/<clip>_depth.mp4 with RGB and depth side by "
+                   "side (default), the depth colour map alone, or no video")
+    p.add_argument("--save-physics", action="store_true",
+                   help="also write the PPM's physical depth d_R: <name>_dR.npy (float32 metres) "
+                   "and <name>_dR.png (colour map); needs a model with a PPM")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
+                   help="where the network runs (default auto: CUDA when available)")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
+                   help="autocast precision of the network (default fp32; ONNX models: fp32 only)")
+    p.add_argument("--batch-size", type=int, default=1,
+                   help="frames per forward pass (folders and video; frames of one size are batched)")
+
+
+# --------------------------------------------------------------------------- inputs
+def _folder_files(path: Path) -> list[Path]:
+    files = sorted(f for f in path.iterdir() if f.suffix.lower() in IMAGE_EXTS)
+    if not files:
+        raise UserError(f"{path}: folder has no images ({', '.join(sorted(IMAGE_EXTS))})")
+    return files
+
+
+def _folder_frames(path: Path, files: list[Path], skipped: list[str]) -> Iterator[tuple[str, np.ndarray]]:
+    """(stem, RGB uint8) for each readable image in a folder; an unreadable one is skipped with a
+    warning and its message appended to `skipped` (one bad file must not stop a long run)."""
+    from ..video import read_image
+    for f in files:
+        try:
+            rgb = read_image(f)
+        except DataError as exc:
+            log.warning("skipped: %s", exc)
+            skipped.append(str(exc))
+            continue
+        yield f"{path.name}/{f.stem}", rgb
 
 
 def _frames(inputs: list[str], every: int, skipped: list[str] | None = None) -> Iterator[tuple[str, np.ndarray]]:
-    """(output stem, RGB uint8 frame) for every image and video frame, in order.
-
-    An unreadable image inside a folder is skipped with a warning and its message appended to
-    `skipped` (one bad file must not stop a long run); a named image that cannot be read is an
-    error (run() checks named images before anything is written)."""
-    from ..data.sample import load_rgb
+    """(output stem, RGB uint8 frame) for every image and video frame, in order (kept for
+    callers that want one flat stream; `run` walks the inputs one by one)."""
+    from ..video import iter_video, read_image
+    skipped = [] if skipped is None else skipped
     for item in inputs:
         path = Path(item)
         if path.is_dir():
-            files = sorted(f for f in path.iterdir() if f.suffix.lower() in IMAGE_EXTS)
-            if not files:
-                raise UserError(f"{path}: folder has no images ({', '.join(sorted(IMAGE_EXTS))})")
-            for f in files:
-                try:
-                    rgb = load_rgb(f)
-                except DataError as exc:
-                    log.warning("skipped: %s", exc)
-                    if skipped is not None:
-                        skipped.append(str(exc))
-                    continue
-                yield f"{path.name}/{f.stem}", (rgb * 255 + 0.5).astype(np.uint8)
+            yield from _folder_frames(path, _folder_files(path), skipped)
         elif path.suffix.lower() in VIDEO_EXTS:
-            yield from _video_frames(path, every)
+            if not path.is_file():
+                raise UserError(f"{path}: video not found")
+            for index, rgb in iter_video(path, every):
+                yield f"{path.stem}/{index:06d}", rgb
         elif path.is_file():
-            yield path.stem, (load_rgb(path) * 255 + 0.5).astype(np.uint8)
+            yield path.stem, read_image(path)
         else:
             raise UserError(f"{path}: input not found")
 
 
-def _video_frames(path: Path, every: int) -> Iterator[tuple[str, np.ndarray]]:
-    import cv2
-    if not path.is_file():
-        raise UserError(f"{path}: video not found")
-    cap = cv2.VideoCapture(str(path))
-    ok, frame = cap.read() if cap.isOpened() else (False, None)
-    if not ok:
-        cap.release()
-        raise UserError(f"{path}: cannot decode video (not a video, or a codec OpenCV lacks)")
-    index = 0
-    try:
-        while ok:
-            if index % every == 0:
-                yield f"{path.stem}/{index:06d}", cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
-            ok, frame = cap.read()
-            index += 1
-    finally:
-        cap.release()
+def _batches(frames: Iterable[tuple[str, np.ndarray]], size: int) -> Iterator[list[tuple[str, np.ndarray]]]:
+    """Consecutive frames of one shape, at most `size` at a time (memory stays bounded)."""
+    batch: list[tuple[str, np.ndarray]] = []
+    for item in frames:
+        if batch and (len(batch) >= size or item[1].shape != batch[0][1].shape):
+            yield batch
+            batch = []
+        batch.append(item)
+    if batch:
+        yield batch
 
 
 def _intrinsics(args: argparse.Namespace, h: int, w: int) -> np.ndarray:
@@ -95,44 +111,128 @@ def _intrinsics(args: argparse.Namespace, h: int, w: int) -> np.ndarray:
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float32)
 
 
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: is an existing file, expected an output folder")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"--out {out}: {parent} is a file, not a folder")
+            break
+
+
+# --------------------------------------------------------------------------- the run
+class _Writer:
+    """Runs the predictor on batches and writes every frame's files."""
+
+    def __init__(self, args: argparse.Namespace, predictor, out: Path):
+        self.args, self.predictor, self.out = args, predictor, out
+        self.count = 0
+        self.K_used = None
+
+    def predict(self, batch: list[tuple[str, np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        import torch
+        images = torch.from_numpy(np.stack([rgb for _, rgb in batch])).permute(0, 3, 1, 2).float() / 255.0
+        if self.args.save_physics:
+            depth, d_r = self.predictor.depth_and_physics(images)
+            return [(depth[i, 0].numpy(), d_r[i, 0].numpy()) for i in range(len(batch))]
+        depth = self.predictor(images)
+        return [(depth[i, 0].float().numpy(), None) for i in range(len(batch))]
+
+    def save(self, stem: str, rgb: np.ndarray, depth: np.ndarray, d_r: np.ndarray | None) -> None:
+        from ..viz import _atomic, colorize_depth, save_depth_outputs, save_png
+        K = _intrinsics(self.args, *depth.shape) if self.args.ply else None
+        self.K_used = K if K is not None else self.K_used
+        save_depth_outputs(self.out / stem, depth, rgb, K)
+        if d_r is not None:
+            base = self.out / stem
+            d_r = np.asarray(d_r, dtype=np.float32)
+            _atomic(base.with_name(base.name + "_dR.npy"), lambda p: np.save(open(p, "wb"), d_r))
+            save_png(base.with_name(base.name + "_dR.png"), colorize_depth(d_r))
+        self.count += 1
+
+    def run_stream(self, frames: Iterable[tuple[str, np.ndarray]], bar, video=None) -> None:
+        for batch in _batches(frames, self.args.batch_size):
+            for (stem, rgb), (depth, d_r) in zip(batch, self.predict(batch)):
+                self.save(stem, rgb, depth, d_r)
+                if video is not None:
+                    video.write(rgb, depth)
+            bar.update(len(batch))
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ..inference import load
-    from ..viz import save_depth_outputs
+    from ..video import DepthVideoWriter, probe_video, read_image
     if args.every < 1:
         raise UserError(f"--every {args.every}: must be at least 1")
-    from ..data.sample import load_rgb
+    if args.batch_size < 1:
+        raise UserError(f"--batch-size {args.batch_size}: must be at least 1")
     if args.intrinsics or args.ply:
         _intrinsics(args, 1, 1)  # refuse malformed --intrinsics / --fov before any work
+    out = Path(args.out)
+    _check_out(out)
     for item in args.inputs:  # refuse before writing anything
         if not Path(item).exists():
             raise UserError(f"{item}: input not found")
-    predictor = load(args.checkpoint)
-    for item in args.inputs:  # a named image that cannot be read is refused before any output
+    predictor = load(args.checkpoint, device=args.device, precision=args.precision)
+    if args.save_physics and not getattr(predictor, "has_physics", False):
+        raise UserError(f"--save-physics: model {predictor.name} has no Physical Prior Module, so no "
+                        "d_R map" + (" (ONNX exports carry depth only)" if not hasattr(predictor, "has_physics") else ""))
+    videos: dict[str, object] = {}
+    for item in args.inputs:  # a named image or video that cannot be read is refused before any output
         path = Path(item)
-        if path.is_file() and path.suffix.lower() not in VIDEO_EXTS:
-            load_rgb(path)
-    out = Path(args.out)
+        if path.is_file() and path.suffix.lower() in VIDEO_EXTS:
+            videos[item] = probe_video(path)
+        elif path.is_file():
+            read_image(path)
     scale = "metric (velocity-supervised, metres)" if predictor.metric else \
         "relative (up to scale: align with median scaling)"
-    print(f"physdepth predict: model {predictor.name}, depth is {scale}")
-    count = 0
-    K_used = None
+    print(f"physdepth predict: model {predictor.name}, depth is {scale} "
+          f"({getattr(predictor, 'device', 'cpu')}, {getattr(predictor, 'precision', 'fp32')})")
+    writer = _Writer(args, predictor, out)
     skipped: list[str] = []
-    for stem, rgb in tqdm(_frames(args.inputs, args.every, skipped), desc="predict", unit="frame",
-                          disable=None):
-        depth = predictor.predict(rgb)
-        K = _intrinsics(args, *depth.shape) if args.ply else None
-        K_used = K if K is not None else K_used
-        save_depth_outputs(out / stem, depth, rgb, K)
-        count += 1
+    mp4s: list[tuple[Path, int]] = []
+    for item in args.inputs:
+        path = Path(item)
+        if path.is_dir():
+            files = _folder_files(path)
+            with tqdm(total=len(files), desc=path.name, unit="image", disable=None) as bar:
+                writer.run_stream(_folder_frames(path, files, skipped), bar)
+        elif item in videos:
+            from ..video import iter_video
+            info = videos[item]
+            total = math.ceil(info.frames / args.every) if info.frames else None
+            frames = ((f"{path.stem}/{i:06d}", rgb) for i, rgb in iter_video(path, args.every))
+            video = None
+            if args.video_out != "none":
+                video = DepthVideoWriter(out / f"{path.stem}_depth.mp4", info.fps / args.every, args.video_out)
+            with tqdm(total=total, desc=path.name, unit="frame", disable=None) as bar:
+                if video is None:
+                    writer.run_stream(frames, bar)
+                else:
+                    with video:
+                        writer.run_stream(frames, bar, video)
+                    mp4s.append((video.path, video.count))
+        else:
+            writer.run_stream([(path.stem, read_image(path))], _NoBar())
+    count = writer.count
     if skipped:
         if not count:
             raise UserError(f"no readable image among the inputs ({len(skipped)} skipped; first: {skipped[0]})")
         print(f"skipped {len(skipped)} unreadable image(s) in folders (named in the warnings above)")
     print(f"wrote {count} frame(s) to {out}/ (<name>_depth.png colour map, _depth.npy float32 metres, "
-          f"_depth16.png uint16 metres×256{', .ply point cloud' if args.ply else ''})")
-    if K_used is not None:
-        print(f"point-cloud intrinsics: fx={K_used[0,0]:.2f} fy={K_used[1,1]:.2f} cx={K_used[0,2]:.2f} cy={K_used[1,2]:.2f}")
+          f"_depth16.png uint16 metres×256{', .ply point cloud' if args.ply else ''}"
+          f"{', _dR.npy / _dR.png physical depth d_R' if args.save_physics else ''})")
+    for path, n in mp4s:
+        print(f"wrote {path} ({n} frames, {args.video_out})")
+    if writer.K_used is not None:
+        K = writer.K_used
+        print(f"point-cloud intrinsics: fx={K[0,0]:.2f} fy={K[1,1]:.2f} cx={K[0,2]:.2f} cy={K[1,2]:.2f}")
     return 0
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
