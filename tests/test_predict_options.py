@@ -134,7 +134,7 @@ def test_out_that_is_a_file_is_refused(run_dir, tmp_path):
     _assert_refused(code, err, str(target), "existing file")
     assert target.read_text() == "keep me"
     code, _, err = _cli("predict", "--checkpoint", str(run_dir), str(img), "--out", str(target / "sub"))
-    _assert_refused(code, err, "is a file")
+    _assert_refused(code, err, "--out")
 
 
 # ----------------------------------------------------------------------------- video

@@ -112,13 +112,9 @@ def _intrinsics(args: argparse.Namespace, h: int, w: int) -> np.ndarray:
 
 
 def _check_out(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: is an existing file, expected an output folder")
-    for parent in out.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise UserError(f"--out {out}: {parent} is a file, not a folder")
-            break
+    """Refuse an --out that is an existing file, lies under one, or cannot be written."""
+    from ..io import check_output_dir
+    check_output_dir(out, "--out")
 
 
 # --------------------------------------------------------------------------- the run
