@@ -58,6 +58,9 @@ class LossConfig:
     photometric_channels: str = "R"
     ssim_alpha: float = 0.85
     automask: bool = True
+    # Leave warped pixels that land outside the source frame out of the photometric minimum
+    # (Monodepth2 lets their border-padded values compete: False keeps that behaviour).
+    mask_out_of_view: bool = False
     rca_form: str = "exp"                      # exp | linear | quadratic
     g: float = 1.3938
     rca_detach_target: bool = True
@@ -78,7 +81,7 @@ class DataConfig:
     test_samples: int = 64
     augment_attenuation: bool = False          # Model B of tab:blds_ablation
     augment_max_beta: float = 0.05
-    flip: bool = True
+    flip: bool = True                          # training: mirror half the samples left-right (K follows)
 
 
 @dataclass

@@ -99,6 +99,11 @@ class PhysDepthModule(L.LightningModule):
         return self._hole_depth
 
     def training_step(self, batch: dict, batch_idx: int):
+        if self.cfg.data.flip:
+            # Mirror half the samples (Monodepth2's augmentation, K kept consistent). Drawn from
+            # torch's RNG, whose state the checkpoint keeps: a resumed run flips the same samples.
+            from .data.transforms import hflip_batch
+            batch = hflip_batch(batch, torch.rand(batch["image"].shape[0]) < 0.5)
         output = self.model(self._network_input(batch))
         axisangle, translation = self.model.pose(batch["image"], batch["sources"])
         result = compute_losses(batch, output, axisangle, translation, self.cfg.loss,

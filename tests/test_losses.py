@@ -331,23 +331,53 @@ def test_compute_losses_rejects_bad_batch():
         compute_losses(dict(batch, sources=batch["sources"][..., :10]), out, aa, t, LossConfig())
 
 
-def test_out_of_view_masking_option_changes_only_border_pixels():
-    import dataclasses
+def test_out_of_view_masking_changes_only_out_of_view_pixels(monkeypatch):
+    """loss.mask_out_of_view: where the warp leaves the source frame the warped candidate is
+    dropped (the pixel falls back to the identity candidate of the automask); every in-view
+    pixel's error is exactly that of the unmasked loss, and the term is the mean of those maps."""
+    import physdepth.losses.objective as objective
 
     batch, out, aa, t, _ = _scene_batch()
-    cfg = SimpleNamespace(**dataclasses.asdict(LossConfig(photometric_channels="RGB")), mask_out_of_view=True)
-    masked = compute_losses(batch, out, aa, t, cfg)["terms"]
+    calls: list[tuple] = []
+    real = objective.photometric_loss
+
+    def spy(*args, **kwargs):
+        result = real(*args, **kwargs)
+        calls.append((kwargs.get("valid"), result))
+        return result
+
+    monkeypatch.setattr(objective, "photometric_loss", spy)
+    torch.manual_seed(0)   # the same automask tie-break noise in both runs
     plain = compute_losses(batch, out, aa, t, LossConfig(photometric_channels="RGB"))["terms"]
+    plain_calls, calls[:] = list(calls), []
+    torch.manual_seed(0)
+    masked = compute_losses(batch, out, aa, t, LossConfig(photometric_channels="RGB", mask_out_of_view=True))["terms"]
+    assert len(calls) == len(plain_calls) == len(out.disparities)
     assert 0.9 < masked["warp_valid_fraction"] < 1.0
-    assert masked["photometric"] == pytest.approx(plain["photometric"].item(), rel=0.5)
+    for (valid, m), (none, p) in zip(calls, plain_calls):
+        assert none is None and valid is not None
+        inside = valid.all(dim=1)                            # (B, 1, H, W): in view of every source
+        assert not inside.all()
+        assert torch.equal(m.error[inside], p.error[inside])
+        assert (m.error[~inside] >= p.error[~inside]).all()  # only candidates were removed
+        assert not torch.equal(m.error, p.error)
+    per_scale = [m.error[m.counted].sum() / m.counted.sum() for _, m in calls]
+    assert masked["photometric"].item() == pytest.approx(torch.stack(per_scale).mean().item(), rel=1e-6)
+    assert masked["photometric"].item() != plain["photometric"].item()
 
 
 def test_compute_losses_under_bf16_autocast_matches_float32():
     cfg = LossConfig(photometric_channels="RGB")
     batch, out, aa, t, _ = _scene_batch()
-    ref = compute_losses(batch, out, aa, t, cfg)["terms"]["photometric"]
+    terms_fp32 = compute_losses(batch, out, aa, t, cfg)["terms"]
+    ref = terms_fp32["photometric"]
     half = _fake_output(out.depth.detach().bfloat16())
     with torch.autocast("cpu", dtype=torch.bfloat16):
         res = compute_losses(batch, half, aa.bfloat16(), t.bfloat16(), cfg)
     assert res["loss"].dtype == torch.float32 and torch.isfinite(res["loss"])
-    assert res["terms"]["photometric"].item() == pytest.approx(ref.item(), rel=0.5, abs=5e-3)
+    # bf16 keeps 8 bits of mantissa (0.4 %): the depth it warps with moves the photometric term
+    # by 0.65 % on this scene; 2 % allows for that and still catches a term computed differently
+    # (a depth 1.5x off gives several times this loss, see test_compute_losses_terms_weights_and_physics).
+    assert res["terms"]["photometric"].item() == pytest.approx(ref.item(), rel=0.02)
+    assert res["terms"]["smoothness"].item() == pytest.approx(terms_fp32["smoothness"].item(), rel=5e-3)
+    assert res["terms"]["warp_valid_fraction"].item() == terms_fp32["warp_valid_fraction"].item()

@@ -1,5 +1,7 @@
-"""Resize and crop that keep the intrinsics consistent with the pixels."""
+"""Resize, crop and flip that keep the intrinsics consistent with the pixels."""
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -42,3 +44,42 @@ def resize_with_K(image: np.ndarray, K: np.ndarray, height: int, width: int) -> 
     """Resize an image to (height, width) and scale K to match."""
     h, w = image.shape[:2]
     return resize_image(image, height, width), scale_intrinsics(K, width / w, height / h)
+
+
+def hflip_batch(batch: dict, which: Any) -> dict:
+    """Mirror the samples ``which`` (bool (B,)) of a collated training batch left-right.
+
+    Image, sources and ground truth are flipped along the width; the intrinsics follow: with
+    pixel centres at integer coordinates (physdepth.geometry), column u goes to W − 1 − u, so
+    cx → W − 1 − cx (and a skew changes sign). The scene is then the mirror image of a real one,
+    still consistent for self-supervision: the pose net sees mirrored motion. Distances,
+    names and conditions are unchanged. Returns a new dict; the input batch is not modified.
+    """
+    import torch
+
+    which = torch.as_tensor(which, dtype=torch.bool).cpu()
+    if not bool(which.any()):
+        return batch
+    out = dict(batch)
+    w = batch["image"].shape[-1]
+    idx = which.nonzero().flatten().to(batch["image"].device)
+
+    def flip(x: torch.Tensor) -> torch.Tensor:
+        x = x.clone()
+        x[idx] = x[idx].flip(-1)
+        return x
+
+    out["image"] = flip(batch["image"])
+    if isinstance(batch.get("sources"), torch.Tensor) and batch["sources"].numel():
+        out["sources"] = flip(batch["sources"])
+    depth = batch.get("depth")
+    if isinstance(depth, torch.Tensor):
+        out["depth"] = flip(depth)
+    elif isinstance(depth, (list, tuple)):  # native GT sizes that differ (collate_samples)
+        out["depth"] = [d.flip(-1) if bool(f) else d for d, f in zip(depth, which.tolist())]
+    if isinstance(batch.get("K"), torch.Tensor):
+        K = batch["K"].clone()
+        K[idx, 0, 2] = (w - 1) - K[idx, 0, 2]
+        K[idx, 0, 1] = -K[idx, 0, 1]
+        out["K"] = K
+    return out

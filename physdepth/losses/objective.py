@@ -60,7 +60,7 @@ def photometric_term(image: torch.Tensor, sources: torch.Tensor, K: torch.Tensor
     alpha = getattr(cfg, "ssim_alpha", 0.85)
     use_automask = getattr(cfg, "automask", True)
     # Monodepth2 lets border-padded out-of-view samples compete; masking them is an option.
-    mask_out_of_view = getattr(cfg, "mask_out_of_view", False)
+    mask_out_of_view = cfg.mask_out_of_view
 
     target = select_channels(image, channels)
     src = select_channels(sources, channels)
