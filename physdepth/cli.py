@@ -20,6 +20,7 @@ COMMANDS = {
     "synth": "write the synthetic adverse-condition world to disk in the generic folder format",
     "export": "export a trained model to ONNX with a parity check",
     "ablate": "train and evaluate the paper's ablation rows at equal budget",
+    "demo": "local web demo (Gradio): depth, d_R, fog slider with AbsRel vs beta, depth video",
 }
 
 

@@ -1,0 +1,39 @@
+"""`physdepth demo`: a local web page to see and use a model (needs the `demo` extra)."""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+
+from ..errors import UserError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", action="append", default=[],
+                   help="run directory, .safetensors, .ckpt or .onnx; give it twice to compare two models "
+                   "side by side (default: runs/physdepth if it exists, else an untrained model, labelled so)")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=7860, help="port (default 7860)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"])
+    p.add_argument("--max-video-frames", type=int, default=300,
+                   help="the video panel converts at most this many frames of a clip (default 300)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if importlib.util.find_spec("gradio") is None:
+        raise UserError('the demo needs Gradio, which is not installed: pip install -e ".[demo]"')
+    if not 0 < args.port < 65536:
+        raise UserError(f"--port {args.port}: must be between 1 and 65535")
+    if args.max_video_frames < 1:
+        raise UserError(f"--max-video-frames {args.max_video_frames}: must be at least 1")
+    from ..demo.app import launch
+    from ..demo.core import resolve_models
+    models, notice = resolve_models(args.checkpoint, device=args.device, precision=args.precision)
+    print(f"physdepth demo: {', '.join(m.label for m in models)} on http://{args.host}:{args.port}/ (Ctrl+C stops)")
+    if notice:
+        print(notice.replace("**", "").replace("`", ""))
+    try:
+        launch(models, notice, args.host, args.port, block=True, max_video_frames=args.max_video_frames)
+    except OSError as exc:
+        raise UserError(f"--port {args.port}: cannot serve on {args.host}:{args.port} ({exc})") from None
+    return 0

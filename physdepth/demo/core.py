@@ -1,0 +1,388 @@
+"""The demo's work, without any web framework: models, samples, image analysis, the fog lab and
+depth video. Every function here is plain Python / NumPy and is tested without a browser;
+`physdepth.demo.app` only lays it out in a Gradio page.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import DataError, UserError
+
+log = logging.getLogger(__name__)
+
+SAMPLE_CONDITIONS = ("night", "fog", "rain", "day")
+SAMPLE_SIZE = (192, 640)          # (H, W) of the built-in samples (KITTI-like aspect)
+MAX_UPLOAD_BYTES = 40 * 1024**2   # images
+MAX_VIDEO_BYTES = 200 * 1024**2
+MAX_VIDEO_FRAMES = 300            # the demo's video panel: the first N frames of a clip
+BETA_MAX = 0.05                   # /m, the fog slider's range (the study's default levels)
+DEFAULT_AIRLIGHT = "#1a1a1a"      # ≈ 0.1 grey: the study's dark night airlight
+PROTOCOL = "AbsRel, median-scaled, 0.001–80 m (as `physdepth study`)"
+DEFAULT_RUN = Path("runs/physdepth")
+
+
+# --------------------------------------------------------------------------- models
+@dataclass
+class DemoModel:
+    """A predictor with the label the page shows."""
+    predictor: object
+    label: str
+    untrained: bool = False
+
+    @property
+    def metric(self) -> bool:
+        return bool(getattr(self.predictor, "metric", False))
+
+    @property
+    def has_physics(self) -> bool:
+        return bool(getattr(self.predictor, "has_physics", False))
+
+
+def untrained_model(height: int = 96, width: int = 320) -> DemoModel:
+    """The tiny preset with random weights, labelled as such (its depth means nothing)."""
+    from ..config import Config
+    from ..inference import Predictor
+    from ..models.physdepth import PhysDepth, model_config
+    torch.manual_seed(0)
+    cfg = Config()
+    cfg.model = model_config("tiny")
+    cfg.data.height, cfg.data.width = height, width
+    return DemoModel(Predictor(PhysDepth(cfg.model), cfg, name="untrained tiny"),
+                     "UNTRAINED tiny model (random weights: its depth means nothing)", untrained=True)
+
+
+def resolve_models(checkpoints: list[str] | None, device: str = "cpu", precision: str = "fp32",
+                   default_run: Path = DEFAULT_RUN) -> tuple[list[DemoModel], str]:
+    """(models, notice) for `physdepth demo`: the given checkpoints (at most two), else the default
+    run directory when it exists, else the untrained tiny model with a notice saying so."""
+    from ..inference import load
+    checkpoints = list(checkpoints or [])
+    if len(checkpoints) > 2:
+        raise UserError(f"--checkpoint given {len(checkpoints)} times: the demo compares at most two models")
+    notice = ""
+    if not checkpoints:
+        if (Path(default_run) / "model.safetensors").is_file():
+            checkpoints = [str(default_run)]
+            notice = f"No --checkpoint given: using the default run `{default_run}`."
+        else:
+            notice = (f"**No checkpoint.** There is no `--checkpoint` and no `{default_run}/`, so this page runs "
+                      "an **untrained** model with random weights: its depth maps show the pipeline, not "
+                      "depth. Train one with `physdepth train`, then `physdepth demo --checkpoint runs/physdepth`.")
+            return [untrained_model()], notice
+    models = []
+    for ck in checkpoints:
+        p = load(ck, device=device, precision=precision)
+        models.append(DemoModel(p, f"{p.name} ({'metric' if p.metric else 'relative'} depth)"))
+    if len(models) == 2 and models[0].label == models[1].label:
+        models[1].label += " #2"
+    return models, notice
+
+
+# --------------------------------------------------------------------------- inputs
+@dataclass
+class Source:
+    """An image the page works on: RGB uint8 (H, W, 3), ground-truth depth (H, W) metres or None."""
+    rgb: np.ndarray
+    depth: np.ndarray | None
+    name: str
+    key: str = ""            # identifies the source in curve caches
+
+    @property
+    def has_gt(self) -> bool:
+        return self.depth is not None
+
+
+@lru_cache(maxsize=16)
+def _render_sample(condition: str, height: int, width: int, index: int) -> tuple[np.ndarray, np.ndarray]:
+    from ..data.synthetic import render_sequence
+    fr = render_sequence(condition, n_frames=1, height=height, width=width, seed=0, split="test",
+                         index=index)
+    return (fr.rgb[0] * 255 + 0.5).astype(np.uint8), fr.depth[0].astype(np.float32)
+
+
+def sample(condition: str, size: tuple[int, int] = SAMPLE_SIZE, index: int = 0) -> Source:
+    """A built-in synthetic sample (rendered by physdepth.data.synthetic) with its z-depth GT."""
+    if condition not in SAMPLE_CONDITIONS:
+        raise UserError(f"unknown sample {condition!r} (known: {', '.join(SAMPLE_CONDITIONS)})")
+    rgb, depth = _render_sample(condition, int(size[0]), int(size[1]), int(index))
+    return Source(rgb, depth, f"synthetic {condition} (test split, index {index})", f"sample:{condition}:{index}")
+
+
+def load_upload(path: str | os.PathLike | None, max_bytes: int = MAX_UPLOAD_BYTES) -> Source:
+    """An uploaded image file, upright (EXIF), as a Source without ground truth; any problem is a
+    UserError with a message for the page (never an exception from a decoder)."""
+    from ..video import read_image
+    if path is None:
+        raise UserError("no file uploaded")
+    path = Path(path)
+    shown = _display_name(path)
+    if not path.is_file():
+        raise UserError(f"{shown}: upload not found (try again)")
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise UserError(f"{shown}: file is {size / 1e6:.1f} MB, above the demo's {max_bytes / 1e6:.0f} MB "
+                        "limit for images")
+    try:
+        rgb = read_image(path)
+    except DataError as exc:
+        raise UserError(str(exc).replace(str(path), shown)) from None
+    except Exception as exc:  # noqa: BLE001 (any decoder failure is the upload's problem)
+        raise UserError(f"{shown}: cannot decode image ({type(exc).__name__})") from None
+    return Source(rgb, None, f"upload {shown}", f"upload:{shown}:{size}:{rgb.shape}")
+
+
+def _display_name(path: Path) -> str:
+    return path.name
+
+
+# --------------------------------------------------------------------------- pictures
+def _figure_to_array(fig) -> np.ndarray:
+    fig.canvas.draw()
+    arr = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    return arr
+
+
+def depth_figure(depth: np.ndarray, metric: bool, title: str, vmax_percentile: float = 95.0,
+                 colormap: str = "magma", what: str = "depth") -> np.ndarray:
+    """A colour-mapped depth map (inverse depth, near = bright, like viz.colorize_depth) with a
+    colour bar in metres, or labelled "relative" when the model is not metric; (h, w, 3) uint8."""
+    import matplotlib
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+    depth = np.asarray(depth, dtype=np.float32)
+    valid = np.isfinite(depth) & (depth > 0)
+    inv = np.where(valid, 1.0 / np.where(valid, depth, 1.0), np.nan)
+    lo = float(np.nanmin(inv)) if valid.any() else 0.0
+    hi = float(np.nanpercentile(inv, vmax_percentile)) if valid.any() else 1.0
+    h, w = depth.shape
+    fig_w = 7.0
+    fig_h = max(1.6, fig_w * h / w * 0.86 + 0.55)
+    fig, ax = plt.subplots(figsize=(fig_w, fig_h), dpi=100)
+    im = ax.imshow(inv, cmap=colormap, vmin=lo, vmax=max(hi, lo + 1e-6), interpolation="bilinear")
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=9)
+    bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+    bar.ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{1 / v:.3g}" if v > 0 else "∞"))
+    bar.set_label(f"{what} [m]" if metric else f"relative {what} (not metric)", fontsize=8)
+    bar.ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    return _figure_to_array(fig)
+
+
+def curve_figure(curves: dict[str, dict[float, float]], current: float, ylabel: str) -> np.ndarray:
+    """AbsRel against β, one line per model, over the β values visited so far."""
+    import matplotlib
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5.5, 3.0), dpi=100)
+    for label, pts in curves.items():
+        if pts:
+            xs = sorted(pts)
+            ax.plot(xs, [pts[x] for x in xs], "o-", ms=3, label=label)
+            if current in pts:
+                ax.plot([current], [pts[current]], "o", ms=8, mfc="none", mec="k")
+    ax.axvline(current, color="0.6", lw=0.8, ls="--")
+    ax.set_xlim(-0.001, BETA_MAX + 0.001)
+    ax.set_xlabel("extinction β [1/m]")
+    ax.set_ylabel(ylabel, fontsize=8)
+    ax.grid(alpha=0.3)
+    if len(curves) > 1:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _figure_to_array(fig)
+
+
+# --------------------------------------------------------------------------- image panel
+@dataclass
+class ImageResult:
+    model: str
+    depth: np.ndarray                  # (H, W) float32
+    depth_image: np.ndarray            # figure with colour bar
+    physics_image: np.ndarray | None   # d_R figure, None without a PPM
+    files: list[str] = field(default_factory=list)
+    summary: str = ""
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in text)[:60].strip("_") or "model"
+
+
+def analyse(source: Source, models: list[DemoModel], out_dir: str | os.PathLike, fov: float = 60.0) -> list[ImageResult]:
+    """Depth (and d_R) of each model on the source, with downloads: float32 `.npy`, 16-bit PNG
+    (metres × 256) and a coloured `.ply` point cloud (intrinsics from a `fov`° horizontal field
+    of view)."""
+    from ..viz import save_depth_outputs
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    h, w = source.rgb.shape[:2]
+    f = (w / 2) / math.tan(math.radians(fov) / 2)
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]], dtype=np.float32)
+    images = torch.from_numpy(source.rgb).permute(2, 0, 1)[None].float() / 255.0
+    stem = _slug(Path(source.name.split(" ", 1)[-1]).stem)
+    results = []
+    for i, m in enumerate(models):
+        p = m.predictor
+        if m.has_physics:
+            depth_t, dr_t = p.depth_and_physics(images)
+        else:
+            depth_t, dr_t = p(images), None
+        depth = depth_t[0, 0].numpy()
+        paths = save_depth_outputs(out_dir / f"{stem}_{i}_{_slug(p.name)}", depth, source.rgb, K)
+        unit = "m" if m.metric else "(relative)"
+        fig = depth_figure(depth, m.metric, f"{m.label}: depth")
+        dr_fig = None
+        if dr_t is not None:
+            dr_fig = depth_figure(dr_t[0, 0].numpy(), True, f"{m.label}: physical depth d_R (PPM)",
+                                  colormap="viridis", what="d_R")
+        valid = depth[np.isfinite(depth) & (depth > 0)]
+        summary = (f"{m.label}: depth {float(valid.min()):.2f} … {float(np.percentile(valid, 95)):.2f} {unit} "
+                   f"(min … 95th percentile)" if valid.size else f"{m.label}: no valid depth")
+        results.append(ImageResult(m.label, depth, fig, dr_fig, [str(x) for x in paths], summary))
+    return results
+
+
+# --------------------------------------------------------------------------- fog lab
+def parse_colour(colour: str | None) -> tuple[float, float, float]:
+    """'#rrggbb', 'rgb(r, g, b)' / 'rgba(...)' (0–255) → RGB in [0, 1]."""
+    text = (colour or DEFAULT_AIRLIGHT).strip()
+    try:
+        if text.startswith("#") and len(text) in (4, 7):
+            h = text[1:]
+            if len(h) == 3:
+                h = "".join(c * 2 for c in h)
+            return tuple(int(h[i:i + 2], 16) / 255.0 for i in (0, 2, 4))
+        if text.startswith("rgb"):
+            vals = [float(v) for v in text[text.index("(") + 1:text.index(")")].split(",")[:3]]
+            return tuple(min(max(v / 255.0, 0.0), 1.0) for v in vals)
+    except ValueError:
+        pass
+    raise UserError(f"airlight colour {colour!r}: expected #rrggbb")
+
+
+def fog(source_rgb: np.ndarray, depth: np.ndarray, beta: float, airlight) -> np.ndarray:
+    """The study's attenuation I·t + A(1 − t), t = exp(−β·D), on a uint8 image → uint8 image."""
+    from ..study import attenuate
+    img = torch.from_numpy(source_rgb).permute(2, 0, 1).float() / 255.0
+    out = attenuate(img, torch.from_numpy(np.asarray(depth, np.float32)), float(beta), airlight)
+    return (out.permute(1, 2, 0).numpy() * 255 + 0.5).clip(0, 255).astype(np.uint8)
+
+
+@dataclass
+class FogResult:
+    fogged: np.ndarray
+    depth_images: list[np.ndarray]
+    errors: dict[str, float | None]        # model label → AbsRel at this β (None: no valid pixel)
+    curve_image: np.ndarray
+    readout: str
+    note: str
+
+
+def clear_air_depth(source: Source, model: DemoModel) -> np.ndarray:
+    """The depth the fog is computed from: ground truth when the source has it, else the model's
+    own prediction on the clear image."""
+    if source.depth is not None:
+        return source.depth
+    return model.predictor.predict(source.rgb)
+
+
+def fog_lab(source: Source, beta: float, airlight, models: list[DemoModel],
+            curves: dict[str, dict[float, float]] | None = None,
+            reference: np.ndarray | None = None) -> FogResult:
+    """Fog the source at β, predict on it with every model and score it.
+
+    With ground truth (synthetic samples) the error is AbsRel against it. For an upload the fog
+    uses the first model's clear-air depth, and the score is self-consistency: AbsRel of the
+    foggy prediction against the same model's clear-air prediction (not accuracy). `curves`
+    collects (β → AbsRel) per model across calls; `reference` is the precomputed clear-air depth
+    of an upload (else it is predicted here)."""
+    from ..eval.metrics import depth_metrics
+    beta = float(beta)
+    if not (math.isfinite(beta) and 0.0 <= beta <= 1.0):
+        raise UserError(f"β {beta}: must be between 0 and 1 /m")
+    airlight = parse_colour(airlight) if isinstance(airlight, str) or airlight is None else tuple(airlight)
+    beta = round(beta, 6)
+    curves = {} if curves is None else curves
+    depth_for_fog = reference if reference is not None else clear_air_depth(source, models[0])
+    foggy = fog(source.rgb, depth_for_fog, beta, airlight)
+    images = torch.from_numpy(foggy).permute(2, 0, 1)[None].float() / 255.0
+    figs, errors = [], {}
+    for m in models:
+        pred = m.predictor(images)[0, 0].numpy()
+        target = source.depth if source.has_gt else (
+            depth_for_fog if m is models[0] else m.predictor.predict(source.rgb))
+        met = depth_metrics(pred, target, min_depth=1e-3, max_depth=80.0, median_scaling=True)
+        err = None if met is None else float(met["abs_rel"])
+        errors[m.label] = err
+        if err is not None:
+            curves.setdefault(m.label, {})[beta] = err
+        figs.append(depth_figure(pred, m.metric, f"{m.label}: depth at β = {beta:.3f} /m"))
+    what = "AbsRel vs ground truth" if source.has_gt else "AbsRel vs own clear-air depth"
+    readout = "  \n".join(f"**{what}** at β = {beta:.3f} /m, {m.label}: "
+                          + ("no valid pixel" if errors[m.label] is None else f"**{errors[m.label]:.4f}**")
+                          for m in models)
+    if source.has_gt:
+        note = ("Fog from the sample's **ground-truth** depth; error = " + PROTOCOL + ".")
+    else:
+        note = (f"This upload has no ground truth: the fog uses **{models[0].label}'s own clear-air depth**, and "
+                "the number is **self-consistency** (AbsRel of the foggy prediction against the same model's "
+                "clear-air prediction), not accuracy.")
+    ylabel = what + " (median-scaled)"
+    return FogResult(foggy, figs, errors, curve_figure(curves, beta, ylabel), readout, note)
+
+
+# --------------------------------------------------------------------------- video panel
+def depth_video(path: str | os.PathLike, model: DemoModel, out_dir: str | os.PathLike,
+                max_frames: int = MAX_VIDEO_FRAMES, progress=None, max_bytes: int = MAX_VIDEO_BYTES) -> tuple[Path, Path, int]:
+    """RGB | depth side-by-side MP4 of (the first `max_frames` frames of) a clip, streamed frame by
+    frame. Returns (browser-playable MP4 — H.264 when an ffmpeg binary is available, else the
+    OpenCV file —, the OpenCV 'mp4v' file, frames written). `progress(fraction, text)` is called
+    after every frame."""
+    from ..video import DepthVideoWriter, iter_video, probe_video, to_browser_mp4
+    if path is None:
+        raise UserError("no video uploaded")
+    path = Path(path)
+    shown = path.name
+    if not path.is_file():
+        raise UserError(f"{shown}: upload not found (try again)")
+    if path.stat().st_size > max_bytes:
+        raise UserError(f"{shown}: file is {path.stat().st_size / 1e6:.0f} MB, above the demo's "
+                        f"{max_bytes / 1e6:.0f} MB limit for videos")
+    try:
+        info = probe_video(path)
+    except UserError as exc:
+        raise UserError(str(exc).replace(str(path), shown)) from None
+    if info.width * info.height > 4096 * 2160:
+        raise UserError(f"{shown}: {info.width}x{info.height} frames are above the demo's 4K limit")
+    total = min(info.frames, max_frames) if info.frames else max_frames
+    out_dir = Path(out_dir)
+    out = out_dir / f"{_slug(path.stem)}_depth.mp4"
+    writer = DepthVideoWriter(out, info.fps, "side-by-side")
+    n = 0
+    with writer:
+        for _, rgb in iter_video(path):
+            if n >= max_frames:
+                break
+            depth = model.predictor.predict(rgb)
+            writer.write(rgb, depth)
+            n += 1
+            if progress is not None:
+                progress(min(n / max(total, 1), 1.0), f"frame {n} / {total}")
+    return to_browser_mp4(out), out, n
+
+
+def session_dir() -> Path:
+    """A fresh folder for one request's downloads (under the system temp folder, which Gradio
+    serves files from)."""
+    return Path(tempfile.mkdtemp(prefix="physdepth-demo-"))
