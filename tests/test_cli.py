@@ -41,10 +41,35 @@ def test_flat_map_message_names_the_collapse():
     assert "flat map" in flat and "ceiling" not in flat and "train.seed" in flat
 
 
-def test_resume_continues_to_the_new_step_count(run_dir):
+def test_resume_continues_from_the_checkpoint(run_dir, monkeypatch):
+    """--resume starts where the checkpoint stopped: at its step, with its weights and optimizer
+    state, the data stream skipping what was seen, then runs on to the new step count."""
+    import copy
+
+    import physdepth.train as train_mod
+    saved = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert saved["global_step"] == 4
+    at_start = {}
+
+    def on_train_start(self):
+        at_start.update(step=self.global_step, resume_step=self.resume_step,
+                        weights={k: v.detach().clone() for k, v in self.state_dict().items()},
+                        optimizer=copy.deepcopy(self.trainer.optimizers[0].state_dict()))
+
+    monkeypatch.setattr(train_mod.PhysDepthModule, "on_train_start", on_train_start, raising=False)
     assert main(["train", "--resume", "--max-steps", "6", "--out", str(run_dir), "--no-eval", *SMALL]) == 0
+    assert at_start["step"] == 4 and at_start["resume_step"] == 4
+    assert at_start["weights"].keys() == saved["state_dict"].keys()
+    assert all(torch.equal(at_start["weights"][k], v) for k, v in saved["state_dict"].items())
+    saved_opt, opt = saved["optimizer_states"][0]["state"], at_start["optimizer"]["state"]
+    assert saved_opt and saved_opt.keys() == opt.keys()
+    for i in saved_opt:
+        assert float(opt[i]["step"]) == float(saved_opt[i]["step"]) > 0, i
+        assert torch.equal(opt[i]["exp_avg"], saved_opt[i]["exp_avg"]), i
+        assert torch.equal(opt[i]["exp_avg_sq"], saved_opt[i]["exp_avg_sq"]), i
     ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert ckpt["global_step"] == 6
+    assert not all(torch.equal(ckpt["state_dict"][k], v) for k, v in saved["state_dict"].items())
 
 
 def test_train_refuses_to_overwrite_without_resume(run_dir, capsys):
@@ -53,13 +78,39 @@ def test_train_refuses_to_overwrite_without_resume(run_dir, capsys):
 
 
 def test_evaluate_prints_protocol_and_writes_json(run_dir, tmp_path, capsys):
+    """The table, the JSON and an independent NumPy computation agree on the numbers."""
+    import torch.nn.functional as F
+
+    from numpy_reference import reference_metrics
+    from physdepth.data.registry import build_dataset
+    from physdepth.eval.metrics import METRIC_NAMES
+    from physdepth.inference import load
     out = tmp_path / "eval.json"
     assert main(["evaluate", "--checkpoint", str(run_dir), "--data", "synth:night", "--json", str(out),
-                 "--max-depth", "50"]) == 0
+                 "--max-depth", "50", "--max-images", "3", "--no-progress"]) == 0
     text = capsys.readouterr().out
-    assert "abs_rel" in text and "median" in text.lower()
+    assert "median scaling per image; depth 0.001-50 m" in text
     data = json.loads(out.read_text())
-    assert data["protocol"]["max_depth"] == 50
+    assert data["protocol"]["max_depth"] == 50 and data["count"] == 3
+    # the table's "all" row prints the JSON means (4 decimals)
+    row = next(line.split() for line in text.splitlines() if line.startswith("all "))
+    assert int(row[1]) == 3
+    for name, printed in zip(METRIC_NAMES, row[2:]):
+        assert float(printed) == pytest.approx(data["mean"][name], abs=6e-5)
+    # the JSON equals Monodepth2's metrics computed here from the model's own predictions
+    predictor = load(run_dir)
+    dataset = build_dataset("synth:night", "test", 64, 128, with_sources=False)
+    refs = []
+    for i in range(3):
+        sample = dataset[i]
+        gt = sample["depth"][0].numpy()
+        pred = F.interpolate(predictor(sample["image"][None]), size=gt.shape, mode="bilinear",
+                             align_corners=False)[0, 0].numpy()
+        refs.append(reference_metrics(pred, gt, 1e-3, 50.0, None))
+        assert data["per_image"][i]["name"] == sample["name"]
+        assert data["per_image"][i]["abs_rel"] == pytest.approx(refs[-1]["abs_rel"], rel=1e-4)
+    for name in METRIC_NAMES:
+        assert data["mean"][name] == pytest.approx(np.mean([r[name] for r in refs]), rel=1e-4, abs=1e-6)
 
 
 def test_predict_images_folder_and_video(run_dir, tmp_path, capsys):

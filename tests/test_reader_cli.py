@@ -14,6 +14,7 @@ import torch.nn.functional as F
 
 from fixtures_datasets import (KITTI_MIXED_SIZES, KITTI_TEST, gt_pattern, make_kitti,
                                make_kitti_mixed_sizes, make_nuscenes, make_robotcar)
+from numpy_reference import reference_metrics
 from physdepth.cli import main
 
 evaluate_mod = importlib.import_module("physdepth.eval.evaluate")  # physdepth.eval.evaluate is also a function
@@ -21,29 +22,6 @@ MAKERS = {"kitti": make_kitti, "robotcar": make_robotcar, "nuscenes": make_nusce
 # What each reader documents as its evaluation protocol (min_depth 1e-3 m and median scaling for all).
 EXPECTED_PROTOCOL = {"kitti": dict(crop="garg", max_depth=80.0), "robotcar": dict(crop=None, max_depth=50.0),
                      "nuscenes": dict(crop=None, max_depth=80.0)}
-GARG = (0.40810811, 0.99189189, 0.03594771, 0.96405229)   # Monodepth2's evaluate_depth.py
-
-
-def reference_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float, max_depth: float,
-                      crop: str | None) -> dict:
-    """Monodepth2's evaluation of one image, written out in NumPy (float64)."""
-    pred, gt = pred.astype(np.float64), gt.astype(np.float64)
-    mask = (gt > min_depth) & (gt < max_depth)
-    if crop == "garg":
-        h, w = gt.shape
-        box = np.array([GARG[0] * h, GARG[1] * h, GARG[2] * w, GARG[3] * w]).astype(np.int32)
-        cropped = np.zeros_like(mask)
-        cropped[box[0]:box[1], box[2]:box[3]] = True
-        mask &= cropped
-    p, g = pred[mask], gt[mask]
-    p = np.clip(p * np.median(g) / np.median(p), min_depth, max_depth)
-    thresh = np.maximum(g / p, p / g)
-    return {"abs_rel": np.mean(np.abs(g - p) / g), "sq_rel": np.mean((g - p) ** 2 / g),
-            "rmse": np.sqrt(np.mean((g - p) ** 2)), "rmse_log": np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)),
-            "a1": np.mean(thresh < 1.25), "a2": np.mean(thresh < 1.25 ** 2), "a3": np.mean(thresh < 1.25 ** 3),
-            "n_valid": int(mask.sum())}
-
-
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """kind -> (data root, run dir), each trained 2 steps through the CLI on first use."""
