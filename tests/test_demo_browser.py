@@ -35,7 +35,6 @@ if not (CHROMIUM and DRIVER):
 from selenium.webdriver.chrome.options import Options  # noqa: E402
 from selenium.webdriver.chrome.service import Service  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
-from selenium.webdriver.common.keys import Keys  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
 SAMPLE = (64, 192)
@@ -107,9 +106,13 @@ def _clear_upload(driver) -> None:
 
 
 def _set_beta(driver, value: float) -> None:
-    box = driver.find_element(By.CSS_SELECTOR, "#beta input[type=number]")
-    box.send_keys(Keys.CONTROL, "a")
-    box.send_keys(f"{value}", Keys.ENTER)
+    """Move the slider's range input to `value` in one step, as a drag that ends there does."""
+    slider = driver.find_element(By.CSS_SELECTOR, "#beta input[type=range]")
+    driver.execute_script(
+        "const e = arguments[0]; e.value = arguments[1];"
+        "e.dispatchEvent(new Event('input', {bubbles: true}));"
+        "e.dispatchEvent(new Event('change', {bubbles: true}));"
+        "e.dispatchEvent(new PointerEvent('pointerup', {bubbles: true}));", slider, str(value))
 
 
 def test_upload_shows_depth_and_physics(page):
@@ -143,7 +146,7 @@ def test_corrupt_upload_shows_the_error(page):
 def test_beta_slider_changes_the_absrel_readout_after_a_bad_upload(page):
     driver, _ = page
     driver.find_element(By.CSS_SELECTOR, "button[role=tab][data-tab-id=fog]").click()
-    WebDriverWait(driver, TIMEOUT).until(lambda d: d.find_elements(By.CSS_SELECTOR, "#beta input[type=number]"))
+    WebDriverWait(driver, TIMEOUT).until(lambda d: d.find_elements(By.CSS_SELECTOR, "#beta input[type=range]"))
     readings = {}
     for beta in (0.01, 0.05):
         _set_beta(driver, beta)
