@@ -309,3 +309,44 @@ def test_study_command_failure_leaves_no_files(tmp_path, monkeypatch):
     with pytest.raises(UserError, match="at least one"):
         _run_study(tmp_path, monkeypatch, data, [])
     assert not (tmp_path / "out").exists()
+
+
+def test_study_command_on_a_real_trained_checkpoint(tmp_path, capsys):
+    """`physdepth study --checkpoint RUN` on a run trained (one step) through the library, with
+    the real physdepth.inference.load: at β = 0 the study's AbsRel is the evaluation's AbsRel,
+    computed here in NumPy from the checkpoint's own predictions."""
+    import torch.nn.functional as F
+
+    from numpy_reference import reference_metrics
+    from physdepth.cli import main
+    from physdepth.config import Config, apply_overrides
+    from physdepth.data.registry import build_dataset
+    from physdepth.inference import load
+    from physdepth.train import fit
+
+    torch.set_num_threads(1)
+    run = tmp_path / "run"
+    cfg = apply_overrides(Config(), ["data.height=64", "data.width=128", "data.batch_size=1",
+                                     "data.num_workers=0", "data.train_samples=2", "data.val_samples=1",
+                                     "train.max_steps=1", "train.checkpoint_every=1"])
+    fit(cfg, run, progress=False)
+    out = tmp_path / "study"
+    assert main(["study", "--checkpoint", str(run), "--data", "synth:night", "--max-images", "2",
+                 "--betas", "0,0.02,0.04", "--max-depth", "60", "--out", str(out), "--no-progress"]) == 0
+    assert "protocol:" in capsys.readouterr().out
+    study = json.loads((out / "study.json").read_text())
+    assert study["betas"] == [0.0, 0.02, 0.04] and study["protocol"]["max_depth"] == 60
+    (name, model), = study["models"].items()
+    assert model["n_images"] == 2 and len(model["curve"]) == 3
+    predictor = load(run)
+    data = build_dataset("synth:night", "test", 64, 128, with_sources=False)
+    for i, row in enumerate(model["per_image"]):
+        sample = data[i]
+        assert row["name"] == sample["name"] and len(row["abs_rel"]) == 3
+        gt = sample["depth"][0].numpy()
+        pred = F.interpolate(predictor(sample["image"][None]), size=gt.shape, mode="bilinear",
+                             align_corners=False)[0, 0].numpy()
+        assert row["abs_rel"][0] == pytest.approx(reference_metrics(pred, gt, 1e-3, 60.0, None)["abs_rel"],
+                                                  rel=1e-4)
+        assert row["abs_rel"][1:] != [row["abs_rel"][0]] * 2      # the fog changed the prediction
+    assert sorted(p.name for p in out.iterdir()) == ["study.json", "study.png"]
