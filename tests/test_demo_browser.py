@@ -3,8 +3,7 @@ headless Chromium (Debian's chromium + chromium-driver, driven by Selenium) uplo
 moves the β slider and uploads a corrupt file, checking what the page shows.
 
 Skips (with the reason) when gradio, selenium or chromium / chromedriver are missing; `.ci/run`
-installs them. Set PHYSDEPTH_DEMO_SCREENSHOT=docs/demo.png to also save the page's screenshot
-(how docs/demo.png was made)."""
+installs them. docs/demo.png is made with the same browser by bench/make_demo_screenshot.py."""
 from __future__ import annotations
 
 import os
@@ -158,8 +157,3 @@ def test_beta_slider_changes_the_absrel_readout_after_a_bad_upload(page):
     assert abs(readings[0.05] - readings[0.01]) > 1e-3, readings
     assert _image_src(driver, "fogged") and _image_src(driver, "fog-depth-0") and _image_src(driver, "curve")
     assert "ground-truth" in _text(driver, "fog-note")
-    shot = os.environ.get("PHYSDEPTH_DEMO_SCREENSHOT")
-    if shot:
-        driver.execute_script("window.scrollTo(0, 0)")
-        Path(shot).parent.mkdir(parents=True, exist_ok=True)
-        driver.save_screenshot(shot)
