@@ -54,3 +54,37 @@ def test_paired_deltas_match_rows_by_seed() -> None:
     assert deltas["PhysDepth"][0][1] == pytest.approx(0.02)
     assert deltas["PhysDepth"][1][1] == pytest.approx(-0.15)
     assert paired_deltas({"PhysDepth": rows["PhysDepth"]}) == {}
+
+
+@pytest.mark.slow
+def test_ablate_command_two_rows_through_the_cli(tmp_path, monkeypatch, capsys) -> None:
+    """`physdepth ablate --rows A,B --seeds S --report FILE`: two rows, one step each. The CLI has
+    no flags for the rendered data size, so Budget's data defaults are shrunk to TOY's here; the
+    steps, size, rows, seeds and report go through the command line."""
+    import functools
+
+    import physdepth.ablate as ablate
+    from physdepth.cli import main
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    monkeypatch.setattr(ablate, "Budget", functools.partial(
+        ablate.Budget, batch_size=2, sequences=2, frames=5, eval_images=2, study_images=2))
+    out, report = tmp_path / "abl", tmp_path / "report.md"
+    rows = "night:main:base,night:blds:Model B (augment-only)"
+    assert main(["ablate", "--out", str(out), "--rows", rows, "--seeds", "3", "--steps", "1",
+                 "--height", "32", "--width", "96", "--report", str(report)]) == 0
+    printed = capsys.readouterr().out
+    text = report.read_text()
+    assert text.strip() in printed                                   # the report is what was printed
+    assert "Budget: 1 steps, batch 2, 96×32" in text
+    assert "| base | 1 |" in text and "| Model B (augment-only) | 1 |" in text
+    results = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*/result.json"))]
+    assert sorted(r["row"] for r in results) == sorted(rows.split(","))
+    assert {r["seed"] for r in results} == {3}                        # --seeds reached the runs
+    assert all(p.name.endswith("-s3") for p in (out / "runs").iterdir())
+    for r in results:
+        assert 0 < r["test"]["abs_rel"] < 10 and f"{r['test']['abs_rel']:.3f}"[:4] in text
+    with pytest.raises(SystemExit):                                  # argparse refuses a bad option
+        main(["ablate", "--steps", "one"])
+    assert main(["ablate", "--out", str(out), "--seeds", "x"]) == 2  # one-line refusal
+    assert "--seeds 'x'" in capsys.readouterr().err
