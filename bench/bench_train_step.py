@@ -21,7 +21,7 @@ from common import interleaved, machine, set_threads, table, verdict, write_resu
 
 from physdepth.config import Config, apply_preset
 from physdepth.losses.objective import compute_losses
-from physdepth.models.physdepth import from_config
+from physdepth.build import build_model
 
 H, W, BATCH = 96, 320, 4
 
@@ -45,7 +45,7 @@ class Step:
     def __init__(self, cfg: Config):
         torch.manual_seed(0)
         self.cfg = cfg
-        self.model = from_config(cfg).train()
+        self.model = build_model(cfg).train()
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.train.lr)
 
     def __call__(self, batch: dict) -> float:

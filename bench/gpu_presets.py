@@ -21,7 +21,7 @@ from common import machine, table, timed, write_results
 
 from physdepth.config import Config, apply_preset
 from physdepth.losses.objective import compute_losses
-from physdepth.models.physdepth import from_config
+from physdepth.build import build_model
 
 PRESETS = ("tiny", "vitb32", "vitb16", "convnext-t", "midas")
 
@@ -40,7 +40,7 @@ def random_batch(batch: int, height: int, width: int, device: str) -> dict:
 
 def bench_preset(preset: str, batch: dict, device: str, steps: int, warmup: int) -> dict:
     cfg = apply_preset(Config(), preset)
-    model = from_config(cfg).to(device).train()
+    model = build_model(cfg).to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     amp = torch.autocast(device_type="cuda" if device == "cuda" else "cpu", dtype=torch.bfloat16)
 

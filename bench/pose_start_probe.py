@@ -23,7 +23,7 @@ from common import RESULTS, set_threads  # noqa: F401  (also puts the checkout o
 from physdepth.config import Config, apply_overrides, apply_preset
 from physdepth.data.registry import build_dataset
 from physdepth.losses.objective import compute_losses
-from physdepth.models.physdepth import from_config
+from physdepth.build import build_model
 
 
 def val_scores(model: torch.nn.Module, batch: dict) -> dict[str, float]:
@@ -60,7 +60,7 @@ def main() -> None:
                           [f"train.seed={args.seed}", f"data.spec=synth:{args.condition}",
                            "data.height=64", "data.width=208", *extra, *args.overrides])
     torch.manual_seed(args.seed)
-    model = from_config(cfg)
+    model = build_model(cfg)
     d = cfg.data
     train = build_dataset(d.spec, "train", d.height, d.width, with_sources=True,
                           num_samples=d.train_samples, seed=args.seed)

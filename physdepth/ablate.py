@@ -22,16 +22,26 @@ from .errors import UserError
 
 PHYSDEPTH = ["model.use_ppm=true", "loss.rca=1.0"]
 BASE = ["model.use_ppm=false", "loss.rca=0"]
+DETACHED = [*PHYSDEPTH, "loss.rca_detach_target=true"]
+ATTACHED = [*PHYSDEPTH, "loss.rca_detach_target=false"]
+# The default before issue 14: per-pixel μ and λ, f(R) from the wide head, d_ES detached.
+OLD_DEFAULT = [*DETACHED, "model.mu_mode=pixel", "model.lambda_mode=pixel", "model.fr_head=wide"]
+AUGMENT = ["data.augment_attenuation=true"]
+# Splits every row of the physics table is scored on: a night-trained model scored in fog
+# measures transfer to air it was not trained in.
+TRANSFER_CONDITIONS = ("night", "fog", "night-fog")
 
 
 @dataclass(frozen=True)
 class Row:
-    """One ablation row: which table it belongs to, its label and its config overrides."""
+    """One ablation row: which table it belongs to, its label and its config overrides.
+    ``scratch`` rows start from random weights even when the budget names a pretrained start."""
 
     table: str
     label: str
     overrides: tuple[str, ...]
     condition: str = "night"
+    scratch: bool = False
 
     @property
     def key(self) -> str:
@@ -42,6 +52,23 @@ def _rows() -> list[Row]:
     # Ordered by what the issue's claims rest on, so an interrupted run has the key rows first.
     r: list[Row] = []
     add = lambda table, label, ov, cond="night": r.append(Row(table, label, tuple(ov), cond))  # noqa: E731
+    # The experiment that decides (issue 14): from the pretrained start, scored on every
+    # transfer split. Core rows first, so that a run cut short has them.
+    for cond in ("night", "fog"):
+        add("physics", "base", BASE, cond)
+        add("physics", "PhysDepth (detached)", DETACHED, cond)
+        add("physics", "PhysDepth (attached)", ATTACHED, cond)
+        add("physics", "Model B (augment-only)", [*BASE, *AUGMENT], cond)
+        add("physics", "PhysDepth (detached) + augment", [*DETACHED, *AUGMENT], cond)
+        add("physics", "PhysDepth (attached) + augment", [*ATTACHED, *AUGMENT], cond)
+    r.append(Row("physics", "base (scratch)", tuple(BASE), "night", scratch=True))
+    r.append(Row("physics", "PhysDepth (detached) (scratch)", tuple(DETACHED), "night", scratch=True))
+    r.append(Row("physics", "PhysDepth (attached) (scratch)", tuple(ATTACHED), "night", scratch=True))
+    for cond in ("night", "fog"):
+        add("physics", "+PPM", ["model.use_ppm=true", "loss.rca=0"], cond)
+        add("physics", "PhysDepth old default (pixel μ λ; wide f(R); detached)", OLD_DEFAULT, cond)
+    add("physics", "PhysDepth Koschmieder (detached)", [*DETACHED, "loss.rca_form=koschmieder"], "fog")
+    add("physics", "PhysDepth Koschmieder (attached)", [*ATTACHED, "loss.rca_form=koschmieder"], "fog")
     for cond in ("night", "fog"):
         add("main", "base", BASE, cond)
         add("main", "+PPM", ["model.use_ppm=true", "loss.rca=0"], cond)
@@ -55,11 +82,20 @@ def _rows() -> list[Row]:
     add("plugin", "ResNet-18 + plug-in (refine)", ["model.host=resnet18", "model.plugin_mode=refine", *PHYSDEPTH])
     for ch in ("G", "B", "RGB"):
         add("channel", f"PPM input {ch}", [*PHYSDEPTH, f"model.ppm_channels={ch}"])
+    # tab:abl_channel_RobotCar_Night_baseline: the base model alone, fed one channel set.
+    for ch in ("R", "G", "B", "RG", "RB", "GB", "RGB"):
+        add("base_channel", f"base fed {ch}", [*BASE, f"model.input_channels={ch}"])
     for form in ("linear", "quadratic"):
         add("attenuation", form, [*PHYSDEPTH, f"loss.rca_form={form}"])
     add("fr", "R instead of f(R)", [*PHYSDEPTH, "model.ppm_input=r"])
-    add("mu_lambda", "global mu, lambda", [*PHYSDEPTH, "model.mu_lambda=global"])
-    add("mu_lambda", "fixed mu, lambda", [*PHYSDEPTH, "model.mu_lambda=fixed"])
+    add("fr", "wide f(R) (stride-8 head)", [*PHYSDEPTH, "model.fr_head=wide"])
+    add("fr", "local f(R) + fidelity |f(R) − R|", [*PHYSDEPTH, "loss.rca_fidelity=0.1"])
+    add("mu_lambda", "mu fixed", [*PHYSDEPTH, "model.mu_mode=fixed"])
+    add("mu_lambda", "mu per-pixel", [*PHYSDEPTH, "model.mu_mode=pixel"])
+    add("mu_lambda", "lambda fixed", [*PHYSDEPTH, "model.lambda_mode=fixed"])
+    add("mu_lambda", "lambda per-pixel", [*PHYSDEPTH, "model.lambda_mode=pixel"])
+    add("mu_lambda", "mu & lambda fixed", [*PHYSDEPTH, "model.mu_mode=fixed", "model.lambda_mode=fixed"])
+    add("mu_lambda", "mu & lambda per-pixel", [*PHYSDEPTH, "model.mu_mode=pixel", "model.lambda_mode=pixel"])
     for g in (1.0, 2.0):
         add("g", f"g={g}", [*PHYSDEPTH, f"loss.g={g}"])
     return r
@@ -81,6 +117,9 @@ class Budget:
     seeds: tuple[int, ...] = (0,)
     repeat_tables: tuple[str, ...] = ("main",)      # tables run for every seed, all conditions
     extra: tuple[str, ...] = field(default_factory=tuple)
+    pretrained: str | None = None                   # a `physdepth pretrain` folder: the start of non-scratch rows
+    val_every: int = 0                              # validation (learning curve) interval; 0: trainer default
+    record: str | None = None                       # folder of committed per-run results (resume across machines)
 
 
 # A quicker subset (`--rows core`): the main comparison on every condition, Model B, one row
@@ -94,18 +133,20 @@ CORE = ("night:main:base", "night:main:+PPM", "night:main:+PPM+RCA (PhysDepth)",
 
 
 def select(rows: str) -> list[Row]:
-    """`all`, `core` (CORE), or a comma list of table names / conditions (e.g. `main,channel`)."""
+    """`all`, `core` (CORE), or a comma list of table names / conditions (e.g. `main,channel`)
+    and row keys `condition:table:label` (e.g. `night:physics:base`)."""
     if rows == "all":
         return list(ROWS)
     if rows == "core":
         return [r for r in ROWS if r.key in CORE]
     wanted = set(rows.split(","))
+    keys = {w for w in wanted if ":" in w}
     known = {r.table for r in ROWS} | {r.condition for r in ROWS}
-    unknown = wanted - known
+    unknown = (wanted - keys - known) | (keys - {r.key for r in ROWS})
     if unknown:
-        raise UserError(f"--rows: unknown table or condition {', '.join(sorted(unknown))} "
-                        f"(known: {', '.join(sorted(known))}, or all)")
-    return [r for r in ROWS if r.table in wanted or r.condition in wanted]
+        raise UserError(f"--rows: unknown table, condition or row {', '.join(sorted(unknown))} "
+                        f"(known: {', '.join(sorted(known))}, a row key condition:table:label, or all)")
+    return [r for r in ROWS if r.table in wanted or r.condition in wanted or r.key in keys]
 
 
 def prepare_data(out: Path, condition: str, budget: Budget) -> Path:
@@ -123,17 +164,38 @@ def _row_dir(out: Path, row: Row, seed: int) -> Path:
     return out / "runs" / f"{safe.strip('-').lower()}-s{seed}"
 
 
-def run_row(row: Row, seed: int, data_root: Path, run_dir: Path, budget: Budget, threads: int) -> dict:
-    """Train one row in a subprocess (its own torch threads), then score it; returns its result."""
+def _record_path(budget: Budget, run_dir: Path) -> Path | None:
+    return Path(budget.record) / f"{run_dir.name}.json" if budget.record else None
+
+
+def start_overrides(row: Row, budget: Budget) -> list[str]:
+    """The weight files a row starts from: the pretrained folder's, unless the row is scratch."""
+    if row.scratch or not budget.pretrained:
+        return []
+    from .pretrain import pretrained_overrides
+    return pretrained_overrides(budget.pretrained)
+
+
+def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: Budget, threads: int) -> dict:
+    """Train one row in a subprocess (its own torch threads), then score it; returns its result.
+
+    ``data_root`` is the row's condition folder, or {condition: folder} for rows of the physics
+    table, which are also scored on the other conditions' test splits. A result already in
+    ``run_dir`` or in the budget's record folder is returned without training."""
+    roots = data_root if isinstance(data_root, dict) else {row.condition: data_root}
+    data_root = roots[row.condition]
     result_path = run_dir / "result.json"
-    if result_path.is_file():
-        return json.loads(result_path.read_text())
+    record = _record_path(budget, run_dir)
+    for done in (result_path, record):
+        if done is not None and done.is_file():
+            return json.loads(done.read_text())
     t0 = time.time()
     cmd = [sys.executable, "-m", "physdepth", "train", "--data", f"folder:{data_root}",
            "--out", str(run_dir), "--max-steps", str(budget.steps), "--height", str(budget.height),
            "--width", str(budget.width), "--batch-size", str(budget.batch_size), "--seed", str(seed),
            "--no-eval", "--no-progress", "--accelerator", "cpu", "--devices", "1",
            f"train.checkpoint_every={max(50, budget.steps // 4)}", "data.num_workers=1",
+           f"train.val_every={budget.val_every}", *start_overrides(row, budget),
            *row.overrides, *budget.extra]
     if (run_dir / "checkpoints" / "last.ckpt").is_file() and not (run_dir / "model.safetensors").is_file():
         cmd.append("--resume")
@@ -145,12 +207,35 @@ def run_row(row: Row, seed: int, data_root: Path, run_dir: Path, budget: Budget,
         if proc.returncode != 0:
             raise RuntimeError(f"row {row.key} seed {seed} failed: see {run_dir / 'train.log'}")
     train_s = time.time() - t0
+    transfer = {c: r for c, r in roots.items() if c != row.condition} if row.table == "physics" else {}
     result = {"row": row.key, "table": row.table, "label": row.label, "condition": row.condition,
-              "seed": seed, "overrides": list(row.overrides), "train_seconds": round(train_s, 1),
-              **score_run(run_dir, data_root, budget)}
+              "seed": seed, "overrides": list(row.overrides), "scratch": row.scratch,
+              "pretrained": bool(start_overrides(row, budget)), "train_seconds": round(train_s, 1),
+              **score_run(run_dir, data_root, budget, transfer),
+              "curve": learning_curve(run_dir)}
     from .io import write_json_atomic
     write_json_atomic(result_path, result)
+    if record is not None:
+        write_json_atomic(record, result)
     return result
+
+
+def learning_curve(run_dir: Path) -> list[dict]:
+    """Validation points logged during training (logs/metrics.csv): step, val abs_rel and,
+    with a PPM, d_R's own val abs_rel."""
+    import csv
+    path = run_dir / "logs" / "metrics.csv"
+    if not path.is_file():
+        return []
+    points = []
+    with open(path) as f:
+        for line in csv.DictReader(f):
+            if line.get("val/abs_rel"):
+                point = {"step": int(line["step"]), "val_abs_rel": float(line["val/abs_rel"])}
+                if line.get("val/d_r_abs_rel"):
+                    point["val_d_r_abs_rel"] = float(line["val/d_r_abs_rel"])
+                points.append(point)
+    return points
 
 
 def _score(predict_fn: Any, data_root: Path, split: str, budget: Budget, name: str | None = None
@@ -166,13 +251,23 @@ def _score(predict_fn: Any, data_root: Path, split: str, budget: Budget, name: s
     return evaluate(predict_fn, subset, proto, batch_size=8, progress=False, name=name).mean
 
 
-def score_run(run_dir: Path, data_root: Path, budget: Budget) -> dict[str, Any]:
-    """val + test Eigen metrics and the test attenuation-study score of a finished run."""
+def score_run(run_dir: Path, data_root: Path, budget: Budget,
+              transfer: dict[str, Path] | None = None) -> dict[str, Any]:
+    """val + test Eigen metrics and the test attenuation-study score of a finished run; with a
+    PPM that has RCA outputs, d_R's own metrics (``d_r``); with ``transfer`` ({condition:
+    folder}), test metrics on those conditions too (``transfer``, and ``d_r_transfer``)."""
     from .data.folder import FolderDataset
     from .inference import load
     from .study import DEFAULT_BETAS, attenuation_study
     predictor = load(run_dir)
     out: dict[str, Any] = {split: _score(predictor, data_root, split, budget) for split in ("val", "test")}
+    physics = predictor.physics_predictor() if predictor.has_physics else None
+    if physics is not None:
+        out["d_r"] = {split: _score(physics, data_root, split, budget) for split in ("val", "test")}
+    if transfer:
+        out["transfer"] = {c: _score(predictor, root, "test", budget) for c, root in transfer.items()}
+        if physics is not None:
+            out["d_r_transfer"] = {c: _score(physics, root, "test", budget) for c, root in transfer.items()}
     ds = FolderDataset(data_root, "test", budget.height, budget.width, with_sources=False)
     study = attenuation_study({"row": predictor}, ds, DEFAULT_BETAS, max_images=budget.study_images,
                               progress=False, level_batch=4)
@@ -180,6 +275,12 @@ def score_run(run_dir: Path, data_root: Path, budget: Budget) -> dict[str, Any]:
     row.pop("per_image")
     out["study"] = row
     return out
+
+
+def dcp_reference(data_root: Path, budget: Budget) -> dict[str, float]:
+    """Test metrics of the training-free dark-channel-prior depth (median scaled)."""
+    from .physics import DarkChannelPrior
+    return _score(DarkChannelPrior(), data_root, "test", budget, name="dcp")
 
 
 def constant_reference(data_root: Path, budget: Budget) -> dict[str, float]:
@@ -195,12 +296,17 @@ def constant_reference(data_root: Path, budget: Budget) -> dict[str, float]:
 def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1) -> list[dict]:
     """Run every row (and its seeds) with `jobs` trainings at a time; returns all results."""
     out = Path(out)
-    conditions = sorted({r.condition for r in rows})
+    conditions = sorted({r.condition for r in rows}
+                        | (set(TRANSFER_CONDITIONS) if any(r.table == "physics" for r in rows) else set()))
     roots = {c: prepare_data(out, c, budget) for c in conditions}
     tasks = []
     for row in rows:
         seeds = budget.seeds if row.table in budget.repeat_tables else budget.seeds[:1]
         tasks += [(row, s) for s in seeds]
+    # Seed-major order: every row's first seed before any row's second, so a run cut short
+    # still has whole paired comparisons.
+    order = {s: i for i, s in enumerate(budget.seeds)}
+    tasks.sort(key=lambda t: order[t[1]])
     threads = max(1, (os.cpu_count() or 2) // jobs)
     print(f"ablation: {len(tasks)} trainings of {budget.steps} steps at {budget.width}x{budget.height}, "
           f"{jobs} at a time with {threads} thread(s) each → {out}")
@@ -208,7 +314,8 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
     def one(task):
         row, seed = task
         t = time.time()
-        res = run_row(row, seed, roots[row.condition], _row_dir(out, row, seed), budget, threads)
+        root = roots if row.table == "physics" else roots[row.condition]
+        res = run_row(row, seed, root, _row_dir(out, row, seed), budget, threads)
         print(f"  done {row.key} seed {seed}: test abs_rel {res['test']['abs_rel']:.4f} "
               f"({time.time() - t:.0f} s)", flush=True)
         return res
@@ -216,17 +323,20 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
         results = list(pool.map(one, tasks))
     from .io import write_json_atomic
     constants = {c: constant_reference(root, budget) for c, root in roots.items()}
+    dcp = {c: dcp_reference(root, budget) for c, root in roots.items()}
     write_json_atomic(out / "ablation.json", {"budget": budget.__dict__, "constant": constants,
-                                              "results": results})
+                                              "dcp": dcp, "results": results})
     return results
 
 
 TABLE_TITLES = {
+    "physics": "The experiment that decides (issue 14): from the day-pretrained start unless marked scratch",
+    "base_channel": "Base model alone fed one channel set (tab:abl_channel_RobotCar_Night_baseline)",
     "main": "Base vs +PPM vs +PPM+RCA (tab:OxforRobot-Night abl)",
     "channel": "PPM input channel (tab:abl_channel); reference row: R = PhysDepth in the main table",
     "attenuation": "Attenuation function (tab:attenuation function); reference: exponential = PhysDepth",
-    "fr": "f(R) vs R (tab:r and fr); reference: f(R) = PhysDepth",
-    "mu_lambda": "Learnable per-pixel vs global vs fixed mu, lambda; reference: per-pixel = PhysDepth",
+    "fr": "f(R) vs R (tab:r and fr); reference: local f(R) = PhysDepth",
+    "mu_lambda": "mu and lambda each fixed / global / per-pixel; reference: global mu, lambda = PhysDepth",
     "g": "g values; reference: g = 1.3938 = PhysDepth",
     "blds": "Cov of Model A / B / C (tab:blds_ablation): A = base, C = PhysDepth (main table)",
     "plugin": "Plug-in on a Monodepth2-style ResNet-18 host (tab:plug-in)",
@@ -234,7 +344,7 @@ TABLE_TITLES = {
 
 
 # The row each table's other rows are compared with on the same seed.
-TABLE_REFERENCE = {"main": "base", "plugin": "ResNet-18 host alone"}
+TABLE_REFERENCE = {"main": "base", "plugin": "ResNet-18 host alone", "physics": "base"}
 
 
 def _stat(values: list[float]) -> str:

@@ -106,7 +106,7 @@ def _check_shapes(path: Path, model: torch.nn.Module, state: dict[str, torch.Ten
 
 def load_model(path: str | Path) -> tuple[torch.nn.Module, Config]:
     """Load a PhysDepth model (eval mode) from a run dir, `.safetensors` or Lightning `.ckpt`."""
-    from .models.physdepth import from_config
+    from .build import build_model
     path = _resolve(Path(path))
     if path.suffix == ".safetensors":
         cfg_dict, state = _read_safetensors(path)
@@ -119,7 +119,7 @@ def load_model(path: str | Path) -> tuple[torch.nn.Module, Config]:
     # Weights come from this file: never fetch or look for pretrained backbones.
     cfg.model.encoder_weights = None
     cfg.model.ppm_weights = None
-    model = from_config(cfg)
+    model = build_model(cfg)
     _check_shapes(path, model, state, cfg.model.preset)
     model.load_state_dict(state, strict=True)
     return model.eval(), cfg

@@ -21,6 +21,7 @@ COMMANDS = {
     "export": "export a trained model to ONNX with a parity check",
     "ablate": "train and evaluate the paper's ablation rows at equal budget",
     "demo": "local web demo (Gradio): depth, d_R, fog slider with AbsRel vs beta, depth video",
+    "pretrain": "train the base network and the PPM on day-time depth: a local pretrained start",
 }
 
 

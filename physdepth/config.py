@@ -24,17 +24,21 @@ class ModelConfig:
     preset: str = "tiny"
     encoder: str = "resnet18"                  # timm model name of the base encoder
     encoder_weights: str | None = None         # local .safetensors/.pth file, never a hub
+    decoder_weights: str | None = None         # local .safetensors of the depth decoder (physdepth pretrain)
     neck_dim: int = 192                        # UniDepth-style neck width (1024 in paper presets)
     decoder_channels: list[int] = field(default_factory=lambda: [16, 24, 48, 64, 96])
     attention_heads: int = 4
     num_scales: int = 4                        # multi-scale outputs (1, 1/2, 1/4, 1/8)
     use_ppm: bool = True                       # False: the base MDE model alone
+    input_channels: str = "RGB"                # channels the base network sees (others zeroed): R, G, RG, ...
     ppm_encoder: str = "convnext_atto"
     ppm_weights: str | None = None
     ppm_channels: str = "R"                    # R, G, B, RG, RB, GB, RGB
-    ppm_input: str = "fr"                      # "fr": f(R) head (identity at init); "r": raw R
-    mu_lambda: str = "pixel"                   # pixel | global | fixed
-    fixed_mu: float = 0.05
+    ppm_input: str = "fr"                      # "fr": learned f(R) (identity at init); "r": raw R
+    fr_head: str = "local"                     # local: tone curve + 5x5 residual | wide: head on stride-8 features
+    mu_mode: str = "global"                    # fixed | global (one learnable scalar) | pixel (a map)
+    lambda_mode: str = "global"                # fixed | global | pixel; the paper's main text: global
+    fixed_mu: float = 0.05                     # the fixed value, or the initial one of global / pixel
     fixed_lambda: float = 1.0
     pose_variant: str = "sfmlearner"           # sfmlearner | short
     pose_channels: str = "R"
@@ -64,6 +68,7 @@ class LossConfig:
     rca_form: str = "exp"                      # exp | linear | quadratic
     g: float = 1.3938
     rca_detach_target: bool = True
+    rca_fidelity: float = 0.0                  # weight of |f(R) - R| (keeps f(R) a radiance)
     rca_normalise: bool = True
 
 
@@ -89,9 +94,12 @@ class TrainConfig:
     """The training engine (Lightning) settings."""
 
     lr: float = 2e-4
+    physics_lr: float = 1e-2                   # global RCA scalars (mu, lambda, tone curve): Adam moves
+                                               # a scalar ~lr a step, 2e-4 would barely move them
     max_steps: int = 600
     seed: int = 0
     checkpoint_every: int = 100
+    val_every: int = 0                         # steps between validations; 0: 10 × checkpoint_every
     log_every: int = 10
     precision: str = "32-true"
     accelerator: str = "auto"
@@ -180,9 +188,16 @@ _POSITIVE_DEPTHS = {("ModelConfig", "min_depth"), ("ModelConfig", "max_depth"),
                     ("TrainConfig", "eval_max_depth")}
 
 
+# Older configs (and checkpoints) chose mu and lambda together; the key sets both.
+_LEGACY_KEYS = {"mu_lambda": ("mu_mode", "lambda_mode")}
+
+
 def _update(section: Any, values: dict[str, Any], where: str) -> None:
     hints = get_type_hints(type(section))
     for key, value in values.items():
+        if key in _LEGACY_KEYS and isinstance(section, ModelConfig):
+            _update(section, {k: value for k in _LEGACY_KEYS[key]}, where)
+            continue
         if key not in hints:
             known = ", ".join(hints)
             raise ConfigError(f"{where}: unknown key {key!r} (known: {known})")

@@ -89,8 +89,10 @@ class Predictor(PredictorBase):
 
     @property
     def has_physics(self) -> bool:
-        """Whether the model has a Physical Prior Module (so its output carries d_R)."""
-        return getattr(self.model, "ppm", None) is not None
+        """Whether the model has a Physical Prior Module with RCA outputs (so its output carries
+        d_R; a PPM trained without the RCA term gives features only)."""
+        ppm = getattr(self.model, "ppm", None)
+        return ppm is not None and getattr(ppm, "rca_outputs", True)
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         own = tuple(images.shape[-2:])

@@ -26,10 +26,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from physdepth.errors import UserError
-from physdepth.losses.rca import rca_depth
 from physdepth.models.decoder import init_depth_head
 from physdepth.models.encoders import crop_to, pad_to_multiple
-from physdepth.models.output import DepthOutput
+from physdepth.models.output import DepthOutput, attach_physics
 from physdepth.models.pose import PoseNet
 from physdepth.models.ppm import PhysicalPriorModule
 
@@ -131,12 +130,9 @@ class _PhysicalOutputs(nn.Module):
         self.rca_form: str = "exp"
         self.rca_g: float = 1.3938
 
-    def _fill_ppm(self, out: DepthOutput, ppm: Any, size: tuple[int, int]) -> DepthOutput:
-        out.f_r, out.mu, out.lam = (crop_to(t, size) for t in (ppm.f_r, ppm.mu, ppm.lam))
-        out.red = crop_to(ppm.red, size)
-        out.d_r = rca_depth(out.f_r, out.mu, out.lam, g=self.rca_g, form=self.rca_form,
-                            max_depth=self.max_depth)
-        return out
+    def _fill_ppm(self, out: DepthOutput, ppm: Any, image: torch.Tensor) -> DepthOutput:
+        return attach_physics(out, ppm, image, self.ppm.index, self.rca_form, self.rca_g,
+                              self.max_depth)
 
     def pose(self, target: torch.Tensor,
              sources: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -198,7 +194,7 @@ class FusionPlugin(_PhysicalOutputs):
         psize = tuple(padded.shape[-2:])
         depths, disps = _crop_scales(depths, psize, size), _crop_scales(disps, psize, size)
         return self._fill_ppm(DepthOutput(depth=depths[0], depths=depths, disparities=disps),
-                              ppm, size)
+                              ppm, image)
 
 
 class RefineHead(nn.Module):
@@ -313,7 +309,7 @@ class RefinePlugin(_PhysicalOutputs):
         # Multiplying by exp(r) (not exp(log d + r)) keeps d exact where r == 0.
         depths, disps = pyramid(host * torch.exp(r), self.num_scales)
         return self._fill_ppm(DepthOutput(depth=depths[0], depths=depths, disparities=disps),
-                              ppm, size)
+                              ppm, image)
 
 
 class HostModel(nn.Module):
@@ -359,7 +355,7 @@ def build_plugged(cfg: Any) -> nn.Module:
     ``model.host`` picks the host (``resnet18``: :class:`Monodepth2ResNet18`, encoder weights
     from the local file ``model.encoder_weights``); ``model.use_ppm=false`` gives the host alone
     (:class:`HostModel`), else ``model.plugin_mode`` = ``fusion`` | ``refine`` plugs in the PPM
-    built from the ``model.ppm_*`` / ``mu_lambda`` options. The pose net follows
+    built from the ``model.ppm_*``, ``fr_head``, ``mu_mode`` / ``lambda_mode`` options. The pose net follows
     ``model.pose_*``; the RCA form and g follow ``loss.rca_form`` / ``loss.g``.
     """
     from physdepth.models.hosts import build_host
@@ -377,7 +373,7 @@ def build_plugged(cfg: Any) -> nn.Module:
                        m.pose_init_forward)
     if not m.use_ppm:
         return HostModel(host, pose_net, m.num_scales)
-    ppm = PhysicalPriorModule.from_config(m)
+    ppm = PhysicalPriorModule.from_config(m, rca_outputs=cfg.loss.rca > 0)
     if m.plugin_mode == "fusion":
         model: _PhysicalOutputs = FusionPlugin(host, ppm, pose_net)
     else:

@@ -18,7 +18,7 @@ from .data.registry import build_dataset
 from .data.sampler import ResumableSampler
 from .errors import UserError
 from .losses.objective import compute_losses
-from .models.physdepth import from_config
+from .build import build_model
 
 log = logging.getLogger(__name__)
 CONFIG_KEY = "physdepth_config"
@@ -57,7 +57,7 @@ class PhysDepthModule(L.LightningModule):
         # Saved as plain types so checkpoints load with torch.load(weights_only=True).
         self.save_hyperparameters({CONFIG_KEY: physdepth_config})
         self.cfg: Config = config_from_dict(physdepth_config)
-        self.model = from_config(self.cfg)
+        self.model = build_model(self.cfg)
         self.resume_step = 0
         self.nonfinite_in_row = 0
         self.nonfinite_total = 0
@@ -128,10 +128,20 @@ class PhysDepthModule(L.LightningModule):
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         from .eval.metrics import depth_metrics
-        depths = self.model(batch["image"]).depth
+        output = self.model(batch["image"])
+        depths, d_rs = output.depth, getattr(output, "d_r", None)
         # (B, 1, Hg, Wg), or a list of (1, Hg, Wg) where native GT sizes differ (collate_samples)
-        values = []
-        for depth, gt in zip(depths, batch["depth"]):
+        values, physics = [], []
+        for i, (depth, gt) in enumerate(zip(depths, batch["depth"])):
+            if d_rs is not None:  # how much depth the red channel's physics carries on its own
+                d_r = d_rs[i]
+                if d_r.shape[-2:] != gt.shape[-2:]:
+                    d_r = torch.nn.functional.interpolate(d_r[None], size=gt.shape[-2:], mode="bilinear",
+                                                          align_corners=False)[0]
+                m = depth_metrics(d_r[0].float().cpu().numpy(), gt[0].float().cpu().numpy(),
+                                  max_depth=self.cfg.train.eval_max_depth)
+                if m is not None:
+                    physics.append(m["abs_rel"])
             if depth.shape[-2:] != gt.shape[-2:]:
                 depth = torch.nn.functional.interpolate(depth[None], size=gt.shape[-2:], mode="bilinear",
                                                         align_corners=False)[0]
@@ -143,6 +153,9 @@ class PhysDepthModule(L.LightningModule):
         if values:
             self.log("val/abs_rel", float(sum(values) / len(values)), prog_bar=True,
                      batch_size=len(values), sync_dist=True)
+        if physics:
+            self.log("val/d_r_abs_rel", float(sum(physics) / len(physics)),
+                     batch_size=len(physics), sync_dist=True)
 
     def on_validation_epoch_start(self) -> None:
         self._val_log_depth = []
@@ -161,7 +174,15 @@ class PhysDepthModule(L.LightningModule):
             log.warning("step %d: %s", self.global_step, message)
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.parameters(), lr=self.cfg.train.lr, betas=(0.9, 0.999))
+        # The RCA model's global scalars get their own rate: Adam moves each parameter about
+        # lr a step, and μ, λ have to travel O(1) in log space, not 2e-4 × steps.
+        ppm = getattr(self.model, "ppm", None)
+        physics = ppm.physics_parameters() if ppm is not None else []
+        ids = {id(p) for p in physics}
+        groups = [{"params": [p for p in self.parameters() if id(p) not in ids]}]
+        if physics:
+            groups.append({"params": physics, "lr": self.cfg.train.physics_lr})
+        return torch.optim.Adam(groups, lr=self.cfg.train.lr, betas=(0.9, 0.999))
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # The automask tie-break noise draws from torch's global RNG: keep its state, so a
@@ -231,7 +252,7 @@ def make_trainer(cfg: Config, run_dir: Path, progress: bool = True) -> L.Trainer
     devices: Any = t.devices
     if isinstance(devices, str) and devices.isdigit():
         devices = int(devices)
-    val_every = max(1, min(t.max_steps, 10 * t.checkpoint_every))
+    val_every = max(1, min(t.max_steps, t.val_every or 10 * t.checkpoint_every))
     return L.Trainer(
         max_steps=t.max_steps, max_epochs=-1, accelerator=t.accelerator, devices=devices,
         strategy=t.strategy, num_nodes=t.num_nodes, precision=t.precision,

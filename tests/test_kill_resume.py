@@ -102,7 +102,7 @@ def _weights_at_init() -> dict[str, torch.Tensor]:
     import lightning as L
 
     from physdepth.commands.train import add_arguments, config_from_args
-    from physdepth.models.physdepth import from_config
+    from physdepth.build import build_model as from_config
     import argparse
     parser = argparse.ArgumentParser()
     add_arguments(parser)

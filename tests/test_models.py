@@ -150,33 +150,45 @@ def _ppm_names(ppm: PhysicalPriorModule) -> set[str]:
     return {n for n, _ in ppm.named_parameters() if not n.startswith("backbone.")}
 
 
-def test_mu_lambda_modes() -> None:
+def test_mu_and_lambda_modes_are_separate() -> None:
     x = _images(2, 64, 96)
-    fixed = PhysicalPriorModule(mu_lambda="fixed", fixed_mu=0.2, fixed_lambda=0.5)
+    fixed = PhysicalPriorModule(mu_mode="fixed", lambda_mode="fixed", fixed_mu=0.2, fixed_lambda=0.5)
     out = fixed(x)
     assert torch.equal(out.mu, torch.full((2, 1, 64, 96), 0.2))
     assert torch.equal(out.lam, torch.full((2, 1, 64, 96), 0.5))
     assert not out.mu.requires_grad and not out.lam.requires_grad
-    assert fixed.head.out.out_channels == 1             # only the f(R) residual
+    assert fixed.head is None and fixed.local is not None     # f(R): local tone curve + residual
 
-    glob = PhysicalPriorModule(mu_lambda="global", fixed_mu=0.2, fixed_lambda=0.5)
+    glob = PhysicalPriorModule(mu_mode="global", lambda_mode="global", fixed_mu=0.2, fixed_lambda=0.5)
     out = glob(x)
-    assert {"mu_raw", "lam"} <= _ppm_names(glob)
+    assert {"mu_scalar.value", "lam_scalar.value"} <= _ppm_names(glob)
     torch.testing.assert_close(out.mu, torch.full_like(out.mu, 0.2))
     (out.mu.mean() + out.lam.mean()).backward()
-    assert glob.mu_raw.grad is not None and glob.lam.grad.item() == pytest.approx(1.0)
+    assert glob.mu_scalar.value.grad is not None
+    assert glob.lam_scalar.value.grad.item() == pytest.approx(1.0)
 
-    pixel = PhysicalPriorModule(mu_lambda="pixel")
-    assert pixel.head.out.out_channels == 3 and "mu_raw" not in _ppm_names(pixel)
+    # One learnable, one fixed: the supplement's two tables vary them one at a time.
+    mixed = PhysicalPriorModule(mu_mode="fixed", lambda_mode="global", fixed_mu=0.2)
+    assert mixed.mu_scalar is None and mixed.lam_scalar is not None
+    out = mixed(x)
+    assert not out.mu.requires_grad and out.lam.requires_grad
+
+    pixel = PhysicalPriorModule(mu_mode="pixel", lambda_mode="pixel", fr_head="wide")
+    assert pixel.head.out.out_channels == 3 and pixel.mu_scalar is None
     out = pixel(x)
     assert (out.mu > 0).all() and out.mu.requires_grad
+    lam_only = PhysicalPriorModule(mu_mode="global", lambda_mode="pixel")
+    assert lam_only.head.out.out_channels == 1               # the λ map alone
+    torch.testing.assert_close(lam_only(x).lam, torch.ones(2, 1, 64, 96))
 
-    with pytest.raises(UserError, match="mu_lambda"):
-        PhysicalPriorModule(mu_lambda="per-image")
+    with pytest.raises(UserError, match="mu_mode"):
+        PhysicalPriorModule(mu_mode="per-image")
+    with pytest.raises(UserError, match="fr_head"):
+        PhysicalPriorModule(fr_head="huge")
 
 
 def test_raw_r_input_and_no_unused_head() -> None:
-    ppm = PhysicalPriorModule(input_mode="r", mu_lambda="fixed")
+    ppm = PhysicalPriorModule(input_mode="r", mu_mode="fixed", lambda_mode="fixed")
     assert ppm.head is None and _ppm_names(ppm) == set()
     x = _images(1, 64, 96)
     x[0, 0, :4, :4] = 0.0

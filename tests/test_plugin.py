@@ -19,7 +19,7 @@ from physdepth.errors import UserError
 from physdepth.losses.objective import compute_losses
 from physdepth.models.hosts import Monodepth2ResNet18
 from physdepth.models.output import DepthOutput
-from physdepth.models.physdepth import from_config
+from physdepth.build import build_model as from_config
 from physdepth.models.pose import PoseNet
 from physdepth.models.ppm import PhysicalPriorModule
 from physdepth.plugin import FusionHost, FusionPlugin, HostModel, RefinePlugin, build_plugged

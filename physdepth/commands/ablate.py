@@ -9,8 +9,9 @@ from ..errors import UserError
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/ablation", help="output folder (resumable)")
-    p.add_argument("--rows", default="all", help="all, or tables / conditions: main,channel,attenuation,"
-                   "fr,mu_lambda,g,blds,plugin,night,fog,day")
+    p.add_argument("--rows", default="all", help="all, or tables / conditions / row keys: physics,main,"
+                   "channel,base_channel,attenuation,fr,mu_lambda,g,blds,plugin,night,fog,day, "
+                   "night:physics:base, ...")
     p.add_argument("--steps", type=int, default=600, help="training steps per row")
     p.add_argument("--height", type=int, default=64)
     p.add_argument("--width", type=int, default=208)
@@ -19,6 +20,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of tables run for every seed (the others: first seed only)")
     p.add_argument("--jobs", type=int, default=1, help="trainings at a time (threads split between them)")
     p.add_argument("--report", help="also write the markdown tables to this file")
+    p.add_argument("--pretrained", help="a `physdepth pretrain` folder: rows start from its weights "
+                   "(rows marked scratch do not)")
+    p.add_argument("--val-every", type=int, default=0,
+                   help="validate every N steps for the learning curves (default: the trainer's)")
+    p.add_argument("--record", help="folder where each finished run's result is also written, and "
+                   "found again (commit it to resume on another machine)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,8 +40,12 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--seeds {args.seeds!r}: expected integers like 0,1,2") from None
     if args.steps < 1 or args.jobs < 1:
         raise UserError("--steps and --jobs must be at least 1")
+    if args.pretrained:
+        from ..pretrain import pretrained_overrides
+        pretrained_overrides(args.pretrained)       # refuses a folder that is not one, now
     budget = Budget(steps=args.steps, height=args.height, width=args.width, seeds=seeds,
-                    repeat_tables=tuple(args.repeat.split(",")))
+                    repeat_tables=tuple(args.repeat.split(",")), pretrained=args.pretrained,
+                    val_every=args.val_every, record=args.record)
     results = run_ablation(args.out, select(args.rows), budget, jobs=args.jobs)
     import json
     constants = json.loads((Path(args.out) / "ablation.json").read_text())["constant"]

@@ -21,7 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", action="append", default=[], metavar="MODULE:CALLABLE",
                    help="a Python callable images (B,3,H,W) in [0,1] -> depth (B,1,H,W) metres, "
                         "from a file (path/to/file.py:fn) or a module (pkg.mod:fn); a class is "
-                        "instantiated without arguments (repeatable)")
+                        "instantiated without arguments; `dcp` is the built-in training-free "
+                        "dark-channel-prior depth (repeatable)")
     add_protocol_arguments(p)
     p.add_argument("--betas", default=None,
                    help="ascending extinction coefficients, e.g. 0,0.01,0.02 or 0,0.005,...,0.05 "
@@ -33,8 +34,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder for study.json and study.png")
 
 
+# Models that need no file: `--model dcp` is the training-free dark-channel-prior depth.
+BUILTIN_MODELS = {"dcp": "physdepth.physics:DarkChannelPrior"}
+
+
 def import_callable(spec: str) -> Any:
-    """`path/to/file.py:name` or `package.module:name` → the callable (a class is instantiated)."""
+    """`path/to/file.py:name`, `package.module:name` or a built-in name (BUILTIN_MODELS) → the
+    callable (a class is instantiated)."""
+    spec = BUILTIN_MODELS.get(spec, spec)
     module_part, sep, attr = spec.rpartition(":")
     if not sep or not module_part or not attr:
         raise UserError(f"--model {spec!r}: expected MODULE:CALLABLE (e.g. mymodels.py:predict)")

@@ -14,7 +14,7 @@ from physdepth.config import LossConfig
 from physdepth.errors import UserError
 from physdepth.geometry import pose_vec_to_matrix, warp
 from physdepth.losses.photometric import photometric_loss, reprojection_error, select_channels
-from physdepth.losses.rca import FR_EPS, rca_loss
+from physdepth.losses.rca import rca_loss, rca_valid
 from physdepth.losses.smoothness import smoothness_loss
 from physdepth.losses.velocity import velocity_loss
 
@@ -141,15 +141,19 @@ def compute_losses(batch: dict, output: Any, axisangle: torch.Tensor | None,
 
     d_r = getattr(output, "d_r", None)
     if cfg.rca > 0 and d_r is not None:
-        f_r = getattr(output, "f_r", None)
-        # Where f(R) sits on its clamp (black or saturated), d_R carries no radiance information.
-        valid = None if f_r is None else (f_r > FR_EPS) & (f_r < 1.0)
+        f_r = _full(getattr(output, "f_r", None))
+        valid = rca_valid(_full(d_r), f_r, max_depth)
         value = rca_loss(_full(d_r), _full(output.depth), valid, max_depth=max_depth,
                          detach_target=cfg.rca_detach_target, normalise=cfg.rca_normalise)
         weighted.append(cfg.rca * value)
         terms["rca"] = value.detach()
-        if valid is not None:
-            terms["rca_valid_fraction"] = valid.float().mean().detach()
+        terms["rca_valid_fraction"] = valid.float().mean().detach()
+        red = getattr(output, "red", None)
+        if cfg.rca_fidelity > 0 and f_r is not None and red is not None:
+            # f(R) is meant to stay a (linearised, denoised) radiance: keep it near R.
+            fidelity = (f_r - _full(red).mean(1, keepdim=True)).abs().mean()
+            weighted.append(cfg.rca_fidelity * fidelity)
+            terms["rca_fidelity"] = fidelity.detach()
 
     distance = batch.get("distance")
     if cfg.velocity > 0 and translation is not None and distance is not None and translation.shape[1] > 0:

@@ -5,6 +5,12 @@ Forward models, all in terms of the optical depth τ = (μ/μ_ref)·d and I0 = e
 * ``exp``       (Beer–Lambert, the paper's eq. rca loss r and c)  I = I0·exp(−μ·d)
 * ``linear``    (supp. eq. linear, I0 rescaled by b, see below)      I = I0·b / (a·τ + b)
 * ``quadratic`` (supp. eq. quadratic)                              I = I0 / (a·τ² + b·τ + c)
+* ``koschmieder`` (beyond the paper: fog adds airlight A)          I = I0·t + A·(1 − t), t = exp(−μ·d)
+
+The Koschmieder form is Beer–Lambert plus the light that the air itself scatters towards the
+camera (Koschmieder 1924; the model of the study, SPEC §3). A is estimated per image from the
+brightest dark-channel pixels (physdepth.physics); where f(R) lies on the far side of A from I0
+no distance explains it, and d_R goes to the clamp (and leaves the RCA mask).
 
 How μ enters the two ablation forms is our decision (the paper gives them with fixed a, b, c
 only): the distance is scaled by μ/μ_ref, μ_ref = 0.05 m⁻¹ (the default fixed μ). So the
@@ -23,11 +29,13 @@ Inverses (d_R) are computed in the log domain or in a cancellation-free form and
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from physdepth.errors import UserError
 
-FORMS = ("exp", "linear", "quadratic")
+FORMS = ("exp", "linear", "quadratic", "koschmieder")
 G_DEFAULT = 1.3938
 MU_REF = 0.05                      # m⁻¹; μ at which the paper's a, b, c apply
 LINEAR_AB = (0.0095, 0.05)         # supp. eq. linear
@@ -50,7 +58,8 @@ def _log_i0(lam: torch.Tensor | float, g: float) -> torch.Tensor | float:
 
 
 def attenuation_forward(d: torch.Tensor, mu: torch.Tensor | float, lam: torch.Tensor | float,
-                        g: float = G_DEFAULT, form: str = "exp", mu_ref: float = MU_REF) -> torch.Tensor:
+                        g: float = G_DEFAULT, form: str = "exp", mu_ref: float = MU_REF,
+                        airlight: torch.Tensor | float | None = None) -> torch.Tensor:
     """Radiance I observed at distance d under the chosen attenuation model (see module doc).
 
     Args:
@@ -58,13 +67,17 @@ def attenuation_forward(d: torch.Tensor, mu: torch.Tensor | float, lam: torch.Te
         mu: attenuation coefficient(s) μ > 0, broadcastable to d.
         lam: λ of I0 = exp(gλ − 1), broadcastable to d.
         g: the SG constant g.
-        form: exp | linear | quadratic.
+        form: exp | linear | quadratic | koschmieder.
         mu_ref: μ at which the linear/quadratic constants hold.
+        airlight: A of the koschmieder form, broadcastable to d (required there).
     """
     _check_form(form)
     i0 = torch.exp(torch.as_tensor(_log_i0(lam, g), dtype=d.dtype, device=d.device))
     if form == "exp":
         return i0 * torch.exp(-mu * d)
+    if form == "koschmieder":
+        t = torch.exp(-mu * d)
+        return i0 * t + _require_airlight(airlight) * (1.0 - t)
     tau = d * mu / mu_ref
     if form == "linear":
         a, b = LINEAR_AB
@@ -73,21 +86,30 @@ def attenuation_forward(d: torch.Tensor, mu: torch.Tensor | float, lam: torch.Te
     return i0 / (a * tau * tau + b * tau + c)
 
 
+def _require_airlight(airlight):
+    if airlight is None:
+        raise UserError("RCA form 'koschmieder' needs the airlight A (estimate it with "
+                        "physdepth.physics.estimate_airlight)")
+    return airlight
+
+
 def rca_depth(f_r: torch.Tensor, mu: torch.Tensor | float, lam: torch.Tensor | float,
               g: float = G_DEFAULT, form: str = "exp", max_depth: float = 80.0,
-              mu_ref: float = MU_REF) -> torch.Tensor:
+              mu_ref: float = MU_REF, airlight: torch.Tensor | float | None = None) -> torch.Tensor:
     """Invert the attenuation model: the depth d_R at which radiance f(R) is observed.
 
     ``exp``: d_R = −ln f(R)/μ + (gλ − 1)/μ (eq. rca loss r and c).
     ``linear``/``quadratic``: solve for τ with Q = I0/f(R), then d = τ·μ_ref/μ (positive root for
     the quadratic, in the form 2(Q − c)/(b + √(b² + 4a(Q − c))) that has no cancellation and a
     denominator ≥ b).
+    ``koschmieder``: t = (f(R) − A)/(I0 − A), d_R = −ln t / μ (no t in (0, 1] → the clamp).
 
     Args:
         f_r: radiance in (0, 1]; clamped to [FR_EPS, 1].
         mu: μ, clamped to ≥ MU_EPS.
         lam, g, form: as in :func:`attenuation_forward`.
         max_depth: upper clamp of d_R.
+        airlight: A (e.g. (B,1,1,1)) for the koschmieder form.
 
     Returns:
         d_R, clamped to [DEPTH_FLOOR, max_depth], never NaN/Inf for finite inputs.
@@ -95,6 +117,16 @@ def rca_depth(f_r: torch.Tensor, mu: torch.Tensor | float, lam: torch.Tensor | f
     _check_form(form)
     f = f_r.clamp(FR_EPS, 1.0)
     mu_t = torch.as_tensor(mu, dtype=f.dtype, device=f.device).clamp(min=MU_EPS)
+    if form == "koschmieder":
+        a = torch.as_tensor(_require_airlight(airlight), dtype=f.dtype, device=f.device)
+        i0 = torch.exp(torch.as_tensor(_log_i0(lam, g), dtype=f.dtype, device=f.device))
+        gap = i0 - a
+        # Keep the denominator away from 0 with its own sign; a ratio <= 0 has no distance.
+        gap = torch.where(gap >= 0, gap.clamp(min=1e-4), gap.clamp(max=-1e-4))
+        t = ((f - a) / gap).clamp(min=math.exp(-_LOG_RATIO_MAX), max=1.0)
+        depth = -torch.log(t) / mu_t
+        depth = torch.nan_to_num(depth, nan=max_depth, posinf=max_depth, neginf=DEPTH_FLOOR)
+        return depth.clamp(DEPTH_FLOOR, max_depth)
     log_q = _log_i0(lam, g) - torch.log(f)  # ln(I0 / f)
     if form == "exp":
         depth = log_q / mu_t
@@ -137,3 +169,13 @@ def rca_loss(d_r: torch.Tensor, d_es: torch.Tensor, valid: torch.Tensor | None =
         return sq.mean()
     weight = valid.expand_as(sq).to(sq.dtype)
     return (sq * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def rca_valid(d_r: torch.Tensor, f_r: torch.Tensor | None, max_depth: float = 80.0) -> torch.Tensor:
+    """Pixels where the RCA term can teach anything: f(R) off its clamp (not black, not
+    saturated) and d_R strictly inside (DEPTH_FLOOR, max_depth). On either clamp the gradient is
+    zero, so such pixels would only dilute the mean."""
+    valid = (d_r > DEPTH_FLOOR * (1 + 1e-4)) & (d_r < max_depth * (1 - 1e-5))
+    if f_r is not None:
+        valid = valid & (f_r > FR_EPS) & (f_r < 1.0)
+    return valid

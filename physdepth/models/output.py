@@ -2,8 +2,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
+
+from physdepth.losses.rca import rca_depth
+from physdepth.models.encoders import crop_to
+from physdepth.physics import estimate_airlight
 
 
 @dataclass
@@ -19,6 +24,7 @@ class DepthOutput:
         mu: (B,1,H,W) attenuation coefficient, > 0 (None without PPM).
         lam: (B,1,H,W) lambda of I0 = exp(g*lambda - 1) (None without PPM).
         red: (B,C,H,W) the PPM input channels (None without PPM).
+        airlight: (B,1,1,1) airlight A of the PPM channels (RCA form ``koschmieder`` only).
     """
 
     depth: torch.Tensor
@@ -29,3 +35,20 @@ class DepthOutput:
     mu: torch.Tensor | None = None
     lam: torch.Tensor | None = None
     red: torch.Tensor | None = None
+    airlight: torch.Tensor | None = None
+
+
+def attach_physics(out: DepthOutput, ppm: Any, image: torch.Tensor, channels: list[int],
+                   form: str, g: float, max_depth: float) -> DepthOutput:
+    """Fill ``out``'s PPM fields from a PPMOutput (maps cropped to the image size) and compute
+    d_R with the RCA form; a PPM built without RCA outputs fills ``red`` only."""
+    size = tuple(image.shape[-2:])
+    out.red = crop_to(ppm.red, size)
+    if ppm.f_r is None:
+        return out
+    out.f_r, out.mu, out.lam = (crop_to(t, size) for t in (ppm.f_r, ppm.mu, ppm.lam))
+    if form == "koschmieder":
+        out.airlight = estimate_airlight(image)[:, channels].mean(1, keepdim=True)
+    out.d_r = rca_depth(out.f_r, out.mu, out.lam, g=g, form=form, max_depth=max_depth,
+                        airlight=out.airlight)
+    return out

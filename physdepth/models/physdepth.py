@@ -9,12 +9,12 @@ from torch import nn
 
 from physdepth.config import PRESETS, ModelConfig
 from physdepth.errors import UserError
-from physdepth.losses.rca import rca_depth
 from physdepth.models.decoder import AttentionBlock, DepthDecoder, init_depth_head
 from physdepth.models.encoders import UniDepthNeck, build_encoder, crop_to, pad_to_multiple
-from physdepth.models.output import DepthOutput
+from physdepth.models.weights import load_depth_head_weights
+from physdepth.models.output import DepthOutput, attach_physics
 from physdepth.models.pose import PoseNet
-from physdepth.models.ppm import PhysicalPriorModule
+from physdepth.models.ppm import PhysicalPriorModule, channel_indices
 
 STRIDE = 32      # the bottleneck stride; inputs are padded to a multiple of it
 
@@ -32,10 +32,11 @@ class PhysDepth(nn.Module):
     ``forward`` and all outputs are cropped back to the input size (scale i to ceil(size/2^i)).
 
     ``rca_form`` and ``rca_g`` (attributes, default "exp" and 1.3938) choose how ``d_r`` is
-    computed from f(R), mu, lam; the trainer may set them from the loss config.
+    computed from f(R), mu, lam; :func:`physdepth.build.build_model` sets them from the loss
+    config. ``rca_outputs=False`` (a run without the RCA term) builds the PPM's features only.
     """
 
-    def __init__(self, cfg: ModelConfig | None = None) -> None:
+    def __init__(self, cfg: ModelConfig | None = None, rca_outputs: bool = True) -> None:
         super().__init__()
         cfg = cfg if cfg is not None else ModelConfig()
         self.cfg = cfg
@@ -46,13 +47,19 @@ class PhysDepth(nn.Module):
                                      skip_channels=(dec[2], dec[3], dec[4]))
         self.neck = UniDepthNeck(self.encoder.channels[-1], cfg.neck_dim)
         self.attention = AttentionBlock(cfg.neck_dim, cfg.attention_heads)
-        self.ppm = PhysicalPriorModule.from_config(cfg) if cfg.use_ppm else None
+        # tab:abl_channel_RobotCar_Night_baseline feeds the base model single channels / pairs.
+        keep = torch.zeros(1, 3, 1, 1)
+        keep[:, channel_indices(cfg.input_channels, "input_channels")] = 1.0
+        self.register_buffer("input_mask", keep, persistent=False)
+        self.ppm = PhysicalPriorModule.from_config(cfg, rca_outputs) if cfg.use_ppm else None
         extra = dict(zip(self.ppm.feature_strides, self.ppm.feature_channels)) if self.ppm else {}
         skips = dict(zip(self.encoder.strides[:3], self.encoder.channels[:3]))
         self.decoder = DepthDecoder(cfg.neck_dim, skips, extra, dec, cfg.num_scales,
                                     cfg.min_depth, cfg.max_depth)
         for head in self.decoder.heads:
             init_depth_head(head, cfg.init_depth, cfg.min_depth, cfg.max_depth)
+        if cfg.decoder_weights:
+            load_depth_head_weights(self, cfg.decoder_weights)
         self.pose_net = PoseNet(cfg.pose_channels, cfg.pose_variant, cfg.pose_translation_scale,
                                 cfg.pose_init_forward)
         self.rca_form: str = getattr(cfg, "rca_form", "exp")
@@ -63,7 +70,7 @@ class PhysDepth(nn.Module):
         if image.dim() != 4 or image.shape[1] != 3:
             raise UserError(f"model input: expected RGB images (B,3,H,W), got {tuple(image.shape)}")
         padded, size = pad_to_multiple(image, STRIDE)
-        feats = self.encoder(padded)
+        feats = self.encoder(padded if self.cfg.input_channels == "RGB" else padded * self.input_mask)
         bottleneck_size = (padded.shape[-2] // STRIDE, padded.shape[-1] // STRIDE)
         x = self.attention(self.neck(feats[-1], bottleneck_size))
         skips = dict(zip(self.encoder.strides[:3], feats[:3]))
@@ -74,10 +81,8 @@ class PhysDepth(nn.Module):
         disps = [crop_to(d, size, 2 ** i) for i, d in enumerate(disps)]
         out = DepthOutput(depth=depths[0], depths=depths, disparities=disps)
         if ppm is not None:
-            out.f_r, out.mu, out.lam = (crop_to(t, size) for t in (ppm.f_r, ppm.mu, ppm.lam))
-            out.red = crop_to(ppm.red, size)
-            out.d_r = rca_depth(out.f_r, out.mu, out.lam, g=self.rca_g, form=self.rca_form,
-                                max_depth=self.cfg.max_depth)
+            attach_physics(out, ppm, image, self.ppm.index, self.rca_form, self.rca_g,
+                           self.cfg.max_depth)
         return out
 
     def pose(self, target: torch.Tensor,
@@ -108,16 +113,3 @@ def create_model(preset: str = "tiny", **overrides: Any) -> PhysDepth:
     DPT-hybrid/large encoders); its MiDaS weights must also come from a local file.
     """
     return PhysDepth(model_config(preset, **overrides))
-
-
-def from_config(cfg: "Config") -> PhysDepth:  # noqa: F821 (physdepth.config.Config)
-    """Build the model of a whole run config: the network from `cfg.model`, and the RCA forward
-    model (form, g) that turns f(R), mu, lam into d_R from `cfg.loss`, so that the `d_r` the
-    model outputs is the one the RCA loss trains."""
-    if cfg.model.host:
-        from ..plugin import build_plugged  # a host model with the PPM plugged in (SPEC §4)
-        return build_plugged(cfg)
-    model = PhysDepth(cfg.model)
-    model.rca_form = cfg.loss.rca_form
-    model.rca_g = cfg.loss.g
-    return model

@@ -3,13 +3,20 @@
 It returns the stage-2/3/4 feature maps (strides 8, 16, 32) that are concatenated into the depth
 decoder, and, at input resolution, the three inputs of the RCA loss:
 
-* f(R) = clamp(R + r, eps, 1): a residual on the red channel whose last convolution is
-  zero-initialised, so f(R) = R exactly at initialisation (the paper's identity start). With
+* f(R), "a linearised, denoised representation of the scene's radiance". ``fr_head="local"``
+  (default): f(R) = clamp(R^γ + r_local, eps, 1) with one learnable global γ (a tone curve, 1 at
+  init) and a residual from two 3×3 convolutions on R alone — a 5×5-pixel receptive field, so
+  f(R) can denoise but cannot paint depth from scene context. ``fr_head="wide"`` (the old
+  option): f(R) = clamp(R + r) with r from a head on the stride-8 ConvNeXt features, whose
+  receptive field is the whole image. Both residuals start at zero: f(R) = R at init. With
   ``input_mode="r"`` f(R) is the raw R (clamped to [eps, 1] so that ln f(R) stays finite).
-* mu > 0 (softplus + eps) and lambda: per-pixel maps from the same head ("pixel", default), one
-  learnable scalar each ("global"), or constants ("fixed", no parameters).
+* μ > 0 (softplus + eps) and λ, each ``fixed`` (a constant), ``global`` (one learnable scalar,
+  the paper's main text) or ``pixel`` (a map from the wide head, the supplement's reading — with
+  a per-pixel λ, d_R can equal any depth and the RCA term constrains nothing).
 
-The module does not compute the RCA depth d_R itself: the loss module owns its forms.
+``rca_outputs=False`` builds the features alone (the +PPM row without the RCA term), so no
+parameter is left without a gradient. The module does not compute d_R: the loss module owns its
+forms.
 """
 from __future__ import annotations
 
@@ -24,8 +31,9 @@ from physdepth.errors import UserError
 from physdepth.models.encoders import create_timm, crop_to, pad_to_multiple
 
 CHANNEL_SETS = ("R", "G", "B", "RG", "RB", "GB", "RGB")
-MU_LAMBDA_MODES = ("pixel", "global", "fixed")
+PARAM_MODES = ("fixed", "global", "pixel")
 INPUT_MODES = ("fr", "r")
+FR_HEADS = ("local", "wide")
 _RGB_INDEX = {"R": 0, "G": 1, "B": 2}
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -43,24 +51,24 @@ def channel_indices(channels: str, what: str = "ppm_channels") -> list[int]:
 
 @dataclass
 class PPMOutput:
-    """What the PPM returns; maps at input resolution are (B,1,H,W) unless noted."""
+    """What the PPM returns; maps at input resolution are (B,1,H,W) unless noted. Without RCA
+    outputs (``rca_outputs=False``) only ``features`` and ``red`` are set."""
 
-    features: list[torch.Tensor]   # stage-2/3/4 maps, strides 8, 16, 32 (of the padded input)
-    red: torch.Tensor              # (B,C,H,W) the selected input channels
-    f_r: torch.Tensor              # f(R) in [F_EPS, 1]
-    mu: torch.Tensor               # attenuation coefficient, > 0
-    lam: torch.Tensor              # lambda of I0 = exp(g*lambda - 1)
+    features: list[torch.Tensor]          # stage-2/3/4 maps, strides 8, 16, 32 (of the padded input)
+    red: torch.Tensor                     # (B,C,H,W) the selected input channels
+    f_r: torch.Tensor | None = None       # f(R) in [F_EPS, 1]
+    mu: torch.Tensor | None = None        # attenuation coefficient, > 0
+    lam: torch.Tensor | None = None       # lambda of I0 = exp(g*lambda - 1)
 
 
 def _softplus_inverse(y: float) -> float:
     return y + math.log(-math.expm1(-y))        # log(exp(y) - 1), stable for small and large y
 
 
-class _Head(nn.Module):
-    """Light head: stride-8 features -> stride 4, fused with the (average-pooled) input channels,
-    -> ``n_out`` maps, bilinearly upsampled to input resolution. Working at stride 4 keeps the head
-    cheap; full-resolution detail of f(R) comes from R itself (f(R) = R + r). The last conv is
-    zero-initialised; its bias holds the initial values."""
+class _WideHead(nn.Module):
+    """Stride-8 features -> stride 4, fused with the (average-pooled) input channels, -> ``n_out``
+    maps, bilinearly upsampled to input resolution. Its receptive field is the whole image. The
+    last conv is zero-initialised; its bias holds the initial values."""
 
     def __init__(self, feat_channels: int, in_channels: int, bias: list[float],
                  width: int = 32) -> None:
@@ -78,6 +86,37 @@ class _Head(nn.Module):
         return F.interpolate(self.out(h), size=x.shape[-2:], mode="bilinear", align_corners=False)
 
 
+class LocalRadiance(nn.Module):
+    """f(R) = clamp(R^γ + r, eps, 1): a global learnable tone curve (γ = 1 at init) and a
+    denoising residual r from two 3×3 convolutions on R (5×5 receptive field, zero at init).
+    No path reaches it from beyond 2 pixels, so on a constant image f(R) is constant."""
+
+    def __init__(self, width: int = 8) -> None:
+        super().__init__()
+        self.gamma_raw = nn.Parameter(torch.tensor(_softplus_inverse(1.0)))
+        self.residual = nn.Sequential(nn.Conv2d(1, width, 3, padding=1), nn.ELU(),
+                                      nn.Conv2d(width, 1, 3, padding=1))
+        nn.init.zeros_(self.residual[-1].weight)
+        nn.init.zeros_(self.residual[-1].bias)
+
+    @property
+    def gamma(self) -> torch.Tensor:
+        return F.softplus(self.gamma_raw)
+
+    def forward(self, r: torch.Tensor) -> torch.Tensor:
+        toned = r.clamp(F_EPS, 1.0) ** self.gamma
+        # Replicate padding: a zero border would read as a dark frame edge.
+        return toned + self.residual(F.pad(r, (2, 2, 2, 2), mode="replicate"))[..., 2:-2, 2:-2]
+
+
+class _Scalar(nn.Module):
+    """One learnable global value, expanded to a map."""
+
+    def __init__(self, value: float) -> None:
+        super().__init__()
+        self.value = nn.Parameter(torch.tensor(float(value)))
+
+
 class PhysicalPriorModule(nn.Module):
     """ConvNeXt on selected colour channels (red by default) -> decoder features + f(R), mu, lam.
 
@@ -87,22 +126,26 @@ class PhysicalPriorModule(nn.Module):
             timm sums the stem kernels for one channel), or None.
         channels: input channel set, one of R, G, B, RG, RB, GB, RGB.
         input_mode: "fr" (learned f(R), identity at init) or "r" (raw R).
-        mu_lambda: "pixel", "global" or "fixed".
+        fr_head: "local" (tone curve + 5×5 residual) or "wide" (head on stride-8 features).
+        mu_mode, lambda_mode: "fixed", "global" or "pixel", each on its own.
         fixed_mu, fixed_lambda: the fixed values, and the initial values of the other modes.
+        rca_outputs: False builds the features only (no f(R), mu, lam, no parameters for them).
     """
 
     def __init__(self, encoder: str = "convnext_atto", weights: str | None = None,
-                 channels: str = "R", input_mode: str = "fr", mu_lambda: str = "pixel",
-                 fixed_mu: float = 0.05, fixed_lambda: float = 1.0) -> None:
+                 channels: str = "R", input_mode: str = "fr", fr_head: str = "local",
+                 mu_mode: str = "global", lambda_mode: str = "global",
+                 fixed_mu: float = 0.05, fixed_lambda: float = 1.0, rca_outputs: bool = True) -> None:
         super().__init__()
         self.index = channel_indices(channels)
-        if input_mode not in INPUT_MODES:
-            raise UserError(f"ppm_input={input_mode!r}: must be one of {', '.join(INPUT_MODES)}")
-        if mu_lambda not in MU_LAMBDA_MODES:
-            raise UserError(f"mu_lambda={mu_lambda!r}: must be one of {', '.join(MU_LAMBDA_MODES)}")
+        for what, value, known in (("ppm_input", input_mode, INPUT_MODES), ("fr_head", fr_head, FR_HEADS),
+                                   ("mu_mode", mu_mode, PARAM_MODES), ("lambda_mode", lambda_mode, PARAM_MODES)):
+            if value not in known:
+                raise UserError(f"{what}={value!r}: must be one of {', '.join(known)}")
         if not fixed_mu > MU_EPS:
             raise UserError(f"fixed_mu={fixed_mu}: must be > {MU_EPS}")
-        self.channels, self.input_mode, self.mu_lambda = channels, input_mode, mu_lambda
+        self.channels, self.input_mode, self.fr_head = channels, input_mode, fr_head
+        self.mu_mode, self.lambda_mode, self.rca_outputs = mu_mode, lambda_mode, rca_outputs
         self.backbone = create_timm(encoder, weights, features_only=True, out_indices=(1, 2, 3),
                                     in_chans=len(self.index))
         if list(self.backbone.feature_info.reduction()) != [8, 16, 32]:
@@ -117,26 +160,56 @@ class PhysicalPriorModule(nn.Module):
                              .view(1, -1, 1, 1), persistent=False)
         mu_raw = _softplus_inverse(fixed_mu - MU_EPS)
         # Only parameters that every forward uses exist (DDP without find_unused_parameters).
-        bias = ([0.0] if input_mode == "fr" else []) + ([mu_raw, fixed_lambda]
-                                                         if mu_lambda == "pixel" else [])
-        self.head = _Head(self.feature_channels[0], len(self.index), bias) if bias else None
-        if mu_lambda == "global":
-            self.mu_raw = nn.Parameter(torch.tensor(mu_raw))
-            self.lam = nn.Parameter(torch.tensor(float(fixed_lambda)))
-        elif mu_lambda == "fixed":
-            self.register_buffer("mu_fixed", torch.tensor(float(fixed_mu)))
-            self.register_buffer("lam_fixed", torch.tensor(float(fixed_lambda)))
+        self.local = None
+        self.head = None
+        self.mu_scalar = self.lam_scalar = None
+        self.register_buffer("mu_fixed", torch.tensor(float(fixed_mu)))
+        self.register_buffer("lam_fixed", torch.tensor(float(fixed_lambda)))
+        if not rca_outputs:
+            return
+        wide_fr = input_mode == "fr" and fr_head == "wide"
+        bias = (([0.0] if wide_fr else []) + ([mu_raw] if mu_mode == "pixel" else [])
+                + ([float(fixed_lambda)] if lambda_mode == "pixel" else []))
+        if bias:
+            self.head = _WideHead(self.feature_channels[0], len(self.index), bias)
+        if input_mode == "fr" and fr_head == "local":
+            self.local = LocalRadiance()
+        if mu_mode == "global":
+            self.mu_scalar = _Scalar(mu_raw)
+        if lambda_mode == "global":
+            self.lam_scalar = _Scalar(fixed_lambda)
 
     @classmethod
-    def from_config(cls, cfg: object) -> "PhysicalPriorModule":
+    def from_config(cls, cfg: object, rca_outputs: bool = True) -> "PhysicalPriorModule":
         """Build from a ``physdepth.config.ModelConfig``."""
         return cls(encoder=cfg.ppm_encoder, weights=cfg.ppm_weights, channels=cfg.ppm_channels,
-                   input_mode=cfg.ppm_input, mu_lambda=cfg.mu_lambda, fixed_mu=cfg.fixed_mu,
-                   fixed_lambda=cfg.fixed_lambda)
+                   input_mode=cfg.ppm_input, fr_head=cfg.fr_head, mu_mode=cfg.mu_mode,
+                   lambda_mode=cfg.lambda_mode, fixed_mu=cfg.fixed_mu,
+                   fixed_lambda=cfg.fixed_lambda, rca_outputs=rca_outputs)
+
+    def physics_parameters(self) -> list[nn.Parameter]:
+        """The global scalars of the RCA model (μ, λ, the tone curve's γ), which the trainer
+        gives their own learning rate."""
+        out = [m.value for m in (self.mu_scalar, self.lam_scalar) if m is not None]
+        return out + ([self.local.gamma_raw] if self.local is not None else [])
+
+    def has_rca_parameters(self) -> bool:
+        """Whether anything in f(R), μ or λ can learn (with raw R and fixed μ, λ nothing can)."""
+        return any(m is not None for m in (self.local, self.head, self.mu_scalar, self.lam_scalar))
 
     def select(self, image: torch.Tensor) -> torch.Tensor:
         """The PPM input channels of an RGB image (B,3,H,W) -> (B,C,H,W)."""
         return image[:, self.index] if self.index != [0, 1, 2] else image
+
+    def _map(self, mode: str, scalar: _Scalar | None, fixed: torch.Tensor, head_out: torch.Tensor | None,
+             shape: tuple[int, ...], softplus: bool) -> torch.Tensor:
+        if mode == "pixel":
+            value = head_out
+        elif mode == "global":
+            value = scalar.value.expand(shape)
+        else:
+            return fixed.expand(shape)
+        return F.softplus(value) + MU_EPS if softplus else value
 
     def forward(self, image: torch.Tensor) -> PPMOutput:
         """image (B,3,H,W) RGB in [0,1] (any size: padded to a multiple of 32 and cropped back).
@@ -147,19 +220,20 @@ class PhysicalPriorModule(nn.Module):
         red = self.select(padded)
         x = ((red - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
         features = [f.contiguous() for f in self.backbone(x)]
+        if not self.rca_outputs:
+            return PPMOutput(features=features, red=crop_to(red, size))
         raw = self.head(features[0], red) if self.head is not None else None
         r = red.mean(1, keepdim=True)                 # one radiance value for multi-channel sets
-        if self.input_mode == "fr":
+        if self.local is not None:
+            r = self.local(r)
+        elif self.input_mode == "fr":
             r = r + raw[:, :1]
         f_r = r.clamp(F_EPS, 1.0)
         shape = (image.shape[0], 1, *padded.shape[-2:])
-        if self.mu_lambda == "pixel":
-            mu = F.softplus(raw[:, -2:-1]) + MU_EPS
-            lam = raw[:, -1:]
-        elif self.mu_lambda == "global":
-            mu = (F.softplus(self.mu_raw) + MU_EPS).expand(shape)
-            lam = self.lam.expand(shape)
-        else:
-            mu, lam = self.mu_fixed.expand(shape), self.lam_fixed.expand(shape)
+        n_lam = 1 if self.lambda_mode == "pixel" else 0
+        mu_map = raw[:, raw.shape[1] - 1 - n_lam:raw.shape[1] - n_lam] if self.mu_mode == "pixel" else None
+        lam_map = raw[:, -1:] if n_lam else None
+        mu = self._map(self.mu_mode, self.mu_scalar, self.mu_fixed, mu_map, shape, softplus=True)
+        lam = self._map(self.lambda_mode, self.lam_scalar, self.lam_fixed, lam_map, shape, softplus=False)
         return PPMOutput(features=features, red=crop_to(red, size), f_r=crop_to(f_r, size),
                          mu=crop_to(mu, size), lam=crop_to(lam, size))

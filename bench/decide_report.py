@@ -1,0 +1,48 @@
+"""Report of the experiment that decides (issue 14): tables, verdicts and learning curves from
+the per-run records in bench/results/decide/ (written by `physdepth ablate --record`).
+
+    python bench/decide_report.py [--data runs/decide] [--out BENCH_SECTION.md]
+
+Writes bench/results/decide_summary.json (records + references) and docs/decide_curves.png and
+prints the markdown tables. The constant-depth and dark-channel references are computed on the
+same rendered test splits (rendered into --data if missing).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from physdepth.ablate import TRANSFER_CONDITIONS, Budget, constant_reference, dcp_reference, prepare_data
+from physdepth.io import write_json_atomic
+from physdepth.physics_report import format_physics_report, plot_curves
+
+ROOT = Path(__file__).resolve().parent
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--records", default=str(ROOT / "results" / "decide"))
+    ap.add_argument("--data", default="runs/decide", help="ablation output folder holding data/")
+    ap.add_argument("--out", help="also write the markdown here")
+    args = ap.parse_args()
+    results = [json.loads(p.read_text()) for p in sorted(Path(args.records).glob("*.json"))]
+    budget = Budget()
+    refs_path = ROOT / "results" / "decide_references.json"
+    if refs_path.is_file():
+        refs = json.loads(refs_path.read_text())
+    else:
+        roots = {c: prepare_data(Path(args.data), c, budget) for c in TRANSFER_CONDITIONS}
+        refs = {"constant": {c: constant_reference(r, budget) for c, r in roots.items()},
+                "dcp": {c: dcp_reference(r, budget) for c, r in roots.items()}}
+        write_json_atomic(refs_path, refs)
+    report = format_physics_report(results, TRANSFER_CONDITIONS, refs["constant"], refs["dcp"])
+    write_json_atomic(ROOT / "results" / "decide_summary.json", {"references": refs, "results": results})
+    plot_curves(results, ROOT.parent / "docs" / "decide_curves.png")
+    print(report)
+    if args.out:
+        Path(args.out).write_text(report)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,126 @@
+"""The report of the experiment that decides (the ablation's ``physics`` table).
+
+Per condition trained on: every row's test abs_rel on its own condition and on the transfer
+splits (night, fog, night-fog), d_R's own abs_rel, Cov, and each row minus base on the same seed
+with a 95 % t-interval (sample std, ddof = 1); beside them the constant-depth map and the
+training-free dark-channel prior. Plus the learning curves (val abs_rel every N steps) as a
+figure.
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+# Two-sided 95 % Student-t quantiles by degrees of freedom (n − 1).
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+
+
+def mean_ci(values: list[float]) -> tuple[float, float | None]:
+    """Mean and the half-width of its 95 % t-interval (sample std, ddof = 1); None for n < 2."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, None
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    return mean, _T95.get(n - 1, 1.96) * sd / math.sqrt(n)
+
+
+def _fmt(values: list[float]) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "–"
+    mean, half = mean_ci(values)
+    return f"{mean:.3f}" if half is None else f"{mean:.3f} ± {half:.3f}"
+
+
+def _test(result: dict, split: str) -> float | None:
+    if split == result["condition"]:
+        return result["test"]["abs_rel"]
+    return result.get("transfer", {}).get(split, {}).get("abs_rel")
+
+
+def _d_r(result: dict) -> float | None:
+    return result.get("d_r", {}).get("test", {}).get("abs_rel")
+
+
+def verdict(deltas: list[float]) -> str:
+    """One sentence from paired differences (row − base, lower abs_rel is better)."""
+    if len(deltas) < 2:
+        return f"one seed ({deltas[0]:+.3f}): no verdict" if deltas else "no paired seed"
+    mean, half = mean_ci(deltas)
+    if mean + half < 0:
+        return f"better than base: {mean:+.3f} ± {half:.3f} (interval below 0)"
+    if mean - half > 0:
+        return f"worse than base: {mean:+.3f} ± {half:.3f} (interval above 0)"
+    return f"not distinguishable from base: {mean:+.3f} ± {half:.3f} (interval spans 0)"
+
+
+def format_physics_report(results: list[dict], splits: tuple[str, ...],
+                          constants: dict[str, dict], dcp: dict[str, dict] | None = None) -> str:
+    """Markdown tables of the physics rows, one per training condition."""
+    rows: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for r in results:
+        if r["table"] == "physics":
+            rows[r["condition"]][r["label"]].append(r)
+    lines = ["Values are the mean over seeds ± the half-width of the 95 % t-interval (sample std, "
+             "ddof = 1); one value: one seed. Test abs_rel with median scaling, 48 test images a split.", ""]
+    for cond, by_label in rows.items():
+        head = " | ".join(f"test {s}" for s in splits)
+        lines += [f"#### Trained on {cond}", "",
+                  f"| row | seeds | {head} | d_R test ({cond}) | Cov | Δ vs base ({cond}, same seed) |",
+                  "|---|---|" + "---|" * len(splits) + "---|---|---|"]
+        base = {r["seed"]: r["test"]["abs_rel"] for r in by_label.get("base", [])}
+        scratch_base = {r["seed"]: r["test"]["abs_rel"] for r in by_label.get("base (scratch)", [])}
+        verdicts = []
+        for label, rs in by_label.items():
+            ref = scratch_base if "(scratch)" in label else base
+            deltas = [r["test"]["abs_rel"] - ref[r["seed"]] for r in rs if r["seed"] in ref]
+            is_ref = label in ("base", "base (scratch)")
+            delta = "reference" if is_ref else (_fmt(deltas) if deltas else "–")
+            cells = " | ".join(_fmt([_test(r, s) for r in rs]) for s in splits)
+            lines.append(f"| {label} | {','.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} | "
+                         f"{cells} | {_fmt([_d_r(r) for r in rs])} | "
+                         f"{_fmt([r['study']['score'] for r in rs if r['study'].get('n_scored', 1)])} | {delta} |")
+            if not is_ref and deltas:
+                verdicts.append(f"- {label} ({'vs base (scratch)' if '(scratch)' in label else 'vs base'}): "
+                                f"{verdict(deltas)}")
+        refs = [("constant depth", constants)] + ([("dark-channel prior (no training)", dcp)] if dcp else [])
+        for name, table in refs:
+            cells = " | ".join(f"{table[s]['abs_rel']:.3f}" if s in table else "–" for s in splits)
+            lines.append(f"| *{name}* | – | {cells} | – | – | – |")
+        lines += ["", *verdicts, ""]
+    return "\n".join(lines)
+
+
+def plot_curves(results: list[dict], path: str | Path) -> Path:
+    """Val abs_rel against step for every physics run (one panel per training condition)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    runs = [r for r in results if r["table"] == "physics" and r.get("curve")]
+    conds = sorted({r["condition"] for r in runs}) or ["night"]
+    fig, axes = plt.subplots(1, len(conds), figsize=(6 * len(conds), 4), squeeze=False)
+    for ax, cond in zip(axes[0], conds):
+        labels = sorted({r["label"] for r in runs if r["condition"] == cond})
+        colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}
+        for r in runs:
+            if r["condition"] != cond:
+                continue
+            steps = [p["step"] for p in r["curve"]]
+            ax.plot(steps, [p["val_abs_rel"] for p in r["curve"]], marker="o", ms=3,
+                    color=colours[r["label"]], alpha=0.85,
+                    label=r["label"] if r["seed"] == min(x["seed"] for x in runs
+                                                         if x["label"] == r["label"] and x["condition"] == cond) else None)
+        ax.set_title(f"trained on {cond}: val abs_rel during training")
+        ax.set_xlabel("step")
+        ax.set_ylabel("val abs_rel (median scaled)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
