@@ -57,7 +57,7 @@ def main() -> None:
         shots.append(Image.open(io.BytesIO(driver.get_screenshot_as_png())))
         driver.find_element(By.CSS_SELECTOR, "button[role=tab][data-tab-id=fog]").click()
         slider = wait.until(lambda d: d.find_element(By.CSS_SELECTOR, "#beta input[type=range]"))
-        for beta in (0.0, 0.01, 0.02, args.beta):
+        for beta in (0.01, 0.02, args.beta):   # 0 is the start value: setting it fires no change
             driver.execute_script("const e = arguments[0]; e.value = arguments[1];"
                                   "e.dispatchEvent(new Event('input', {bubbles: true}));"
                                   "e.dispatchEvent(new Event('change', {bubbles: true}));", slider, str(beta))

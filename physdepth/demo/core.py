@@ -169,12 +169,11 @@ def depth_figure(depth: np.ndarray, metric: bool, title: str, vmax_percentile: f
     h, w = depth.shape
     fig_w = 7.0
     fig_h = max(1.6, fig_w * h / w * 0.86 + 0.55)
-    fig, ax = plt.subplots(figsize=(fig_w, fig_h), dpi=100)
+    fig, ax = plt.subplots(figsize=(fig_w, fig_h - 0.3), dpi=100)
     im = ax.imshow(inv, cmap=colormap, vmin=lo, vmax=max(hi, lo + 1e-6), interpolation="bilinear")
-    ax.set_axis_off()
-    ax.set_title(title, fontsize=9)
+    ax.set_axis_off()   # the page's label names the model (`title` kept for other callers)
     bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
-    bar.ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{1 / v:.3g}" if v > 0 else "∞"))
+    bar.ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{1 / v:.4g}" if v > 0 else "∞"))
     bar.set_label(f"{what} [m]" if metric else f"relative {what} (not metric)", fontsize=8)
     bar.ax.tick_params(labelsize=7)
     fig.tight_layout()
@@ -197,6 +196,7 @@ def curve_figure(curves: dict[str, dict[float, float]], current: float, ylabel: 
     ax.set_xlim(-0.001, BETA_MAX + 0.001)
     ax.set_xlabel("extinction β [1/m]")
     ax.set_ylabel(ylabel, fontsize=8)
+    ax.ticklabel_format(axis="y", useOffset=False, style="plain")
     ax.grid(alpha=0.3)
     if len(curves) > 1:
         ax.legend(fontsize=7)
