@@ -53,22 +53,26 @@ def _rows() -> list[Row]:
     r: list[Row] = []
     add = lambda table, label, ov, cond="night": r.append(Row(table, label, tuple(ov), cond))  # noqa: E731
     # The experiment that decides (issue 14): from the pretrained start, scored on every
-    # transfer split. Core rows first, so that a run cut short has them.
-    for cond in ("night", "fog"):
-        add("physics", "base", BASE, cond)
-        add("physics", "PhysDepth (detached)", DETACHED, cond)
-        add("physics", "PhysDepth (attached)", ATTACHED, cond)
-        add("physics", "Model B (augment-only)", [*BASE, *AUGMENT], cond)
-        add("physics", "PhysDepth (detached) + augment", [*DETACHED, *AUGMENT], cond)
-        add("physics", "PhysDepth (attached) + augment", [*ATTACHED, *AUGMENT], cond)
-    r.append(Row("physics", "base (scratch)", tuple(BASE), "night", scratch=True))
-    r.append(Row("physics", "PhysDepth (detached) (scratch)", tuple(DETACHED), "night", scratch=True))
-    r.append(Row("physics", "PhysDepth (attached) (scratch)", tuple(ATTACHED), "night", scratch=True))
+    # transfer split. Ordered by what the verdict rests on, so that a run cut short has it.
+    kosch = "loss.rca_form=koschmieder"
+    for label, ov, conds in (
+            ("base", BASE, ("night", "fog")),
+            ("PhysDepth (detached)", DETACHED, ("night", "fog")),
+            ("PhysDepth Koschmieder (detached)", [*DETACHED, kosch], ("fog",)),
+            ("PhysDepth (attached)", ATTACHED, ("night", "fog")),
+            ("PhysDepth Koschmieder (attached)", [*ATTACHED, kosch], ("fog",)),
+            ("Model B (augment-only)", [*BASE, *AUGMENT], ("night", "fog")),
+            ("PhysDepth (detached) + augment", [*DETACHED, *AUGMENT], ("night", "fog")),
+            ("PhysDepth (attached) + augment", [*ATTACHED, *AUGMENT], ("night", "fog"))):
+        for cond in conds:
+            add("physics", label, ov, cond)
+    for label, ov in (("base (scratch)", BASE), ("PhysDepth (detached) (scratch)", DETACHED),
+                      ("PhysDepth (attached) (scratch)", ATTACHED)):
+        r.append(Row("physics", label, tuple(ov), "night", scratch=True))
     for cond in ("night", "fog"):
         add("physics", "+PPM", ["model.use_ppm=true", "loss.rca=0"], cond)
         add("physics", "PhysDepth old default (pixel μ λ; wide f(R); detached)", OLD_DEFAULT, cond)
-    add("physics", "PhysDepth Koschmieder (detached)", [*DETACHED, "loss.rca_form=koschmieder"], "fog")
-    add("physics", "PhysDepth Koschmieder (attached)", [*ATTACHED, "loss.rca_form=koschmieder"], "fog")
+        add("physics", "PhysDepth mu fixed (detached)", [*DETACHED, "model.mu_mode=fixed"], cond)
     for cond in ("night", "fog"):
         add("main", "base", BASE, cond)
         add("main", "+PPM", ["model.use_ppm=true", "loss.rca=0"], cond)
@@ -132,13 +136,26 @@ CORE = ("night:main:base", "night:main:+PPM", "night:main:+PPM+RCA (PhysDepth)",
         "night:plugin:ResNet-18 + plug-in (refine)")
 
 
+# The experiment that decides, split as issue 14 asks: core rows on >= 3 seeds, extended rows
+# on seed 0 first.
+PHYSICS_CORE = tuple(f"{c}:physics:{label}" for c in ("night", "fog") for label in (
+    "base", "PhysDepth (detached)", "PhysDepth (attached)", "Model B (augment-only)",
+    "PhysDepth (detached) + augment")) + ("fog:physics:PhysDepth Koschmieder (detached)",
+                                           "night:physics:base (scratch)",
+                                           "night:physics:PhysDepth (detached) (scratch)")
+
+
 def select(rows: str) -> list[Row]:
-    """`all`, `core` (CORE), or a comma list of table names / conditions (e.g. `main,channel`)
-    and row keys `condition:table:label` (e.g. `night:physics:base`)."""
+    """`all`, `core` (CORE), `physics-core` / `physics-extended` (the deciding experiment's two
+    parts), or a comma list of table names / conditions (e.g. `main,channel`) and row keys
+    `condition:table:label` (e.g. `night:physics:base`)."""
     if rows == "all":
         return list(ROWS)
     if rows == "core":
         return [r for r in ROWS if r.key in CORE]
+    if rows in ("physics-core", "physics-extended"):
+        core = rows == "physics-core"
+        return [r for r in ROWS if r.table == "physics" and (r.key in PHYSICS_CORE) == core]
     wanted = set(rows.split(","))
     keys = {w for w in wanted if ":" in w}
     known = {r.table for r in ROWS} | {r.condition for r in ROWS}
@@ -293,8 +310,10 @@ def constant_reference(data_root: Path, budget: Budget) -> dict[str, float]:
     return _score(constant, data_root, "test", budget, name="constant")
 
 
-def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1) -> list[dict]:
-    """Run every row (and its seeds) with `jobs` trainings at a time; returns all results."""
+def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1,
+                 threads: int | None = None) -> list[dict]:
+    """Run every row (and its seeds) with `jobs` trainings at a time, each on `threads` torch
+    threads (default: the cores shared out); returns all results."""
     out = Path(out)
     conditions = sorted({r.condition for r in rows}
                         | (set(TRANSFER_CONDITIONS) if any(r.table == "physics" for r in rows) else set()))
@@ -307,7 +326,7 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
     # still has whole paired comparisons.
     order = {s: i for i, s in enumerate(budget.seeds)}
     tasks.sort(key=lambda t: order[t[1]])
-    threads = max(1, (os.cpu_count() or 2) // jobs)
+    threads = threads or max(1, (os.cpu_count() or 2) // jobs)
     print(f"ablation: {len(tasks)} trainings of {budget.steps} steps at {budget.width}x{budget.height}, "
           f"{jobs} at a time with {threads} thread(s) each → {out}")
 

@@ -14,7 +14,14 @@ TOY = Budget(steps=2, height=32, width=96, batch_size=2, sequences=2, frames=5, 
 
 def test_every_paper_table_has_rows_and_rows_differ() -> None:
     tables = {r.table for r in ROWS}
-    assert tables == {"main", "channel", "attenuation", "fr", "mu_lambda", "g", "blds", "plugin"}
+    assert tables == {"physics", "main", "channel", "base_channel", "attenuation", "fr", "mu_lambda",
+                      "g", "blds", "plugin"}
+    mu_lambda = {r.label: r.overrides for r in ROWS if r.table == "mu_lambda"}
+    assert any("model.mu_mode=fixed" in o and not any("lambda_mode" in x for x in o) for o in mu_lambda.values())
+    assert any("model.lambda_mode=pixel" in o and not any("mu_mode" in x for x in o) for o in mu_lambda.values())
+    assert len([r for r in ROWS if r.table == "base_channel"]) == 7       # R, G, B, RG, RB, GB, RGB
+    physics = [r for r in ROWS if r.table == "physics"]
+    assert {r.condition for r in physics} == {"night", "fog"} and any(r.scratch for r in physics)
     assert {r.condition for r in ROWS if r.table == "main"} == {"night", "fog", "day"}
     keys = [r.key for r in ROWS]
     assert len(keys) == len(set(keys))

@@ -20,6 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of tables run for every seed (the others: first seed only)")
     p.add_argument("--jobs", type=int, default=1, help="trainings at a time (threads split between them)")
     p.add_argument("--report", help="also write the markdown tables to this file")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per training (default: the cores divided by --jobs)")
     p.add_argument("--pretrained", help="a `physdepth pretrain` folder: rows start from its weights "
                    "(rows marked scratch do not)")
     p.add_argument("--val-every", type=int, default=0,
@@ -46,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     budget = Budget(steps=args.steps, height=args.height, width=args.width, seeds=seeds,
                     repeat_tables=tuple(args.repeat.split(",")), pretrained=args.pretrained,
                     val_every=args.val_every, record=args.record)
-    results = run_ablation(args.out, select(args.rows), budget, jobs=args.jobs)
+    results = run_ablation(args.out, select(args.rows), budget, jobs=args.jobs, threads=args.threads)
     import json
     constants = json.loads((Path(args.out) / "ablation.json").read_text())["constant"]
     report = format_report(results, budget, constants)
