@@ -57,17 +57,17 @@ def _rows() -> list[Row]:
     kosch = "loss.rca_form=koschmieder"
     for label, ov, conds in (
             ("base", BASE, ("night", "fog")),
-            ("PhysDepth (detached)", DETACHED, ("night", "fog")),
-            ("PhysDepth Koschmieder (detached)", [*DETACHED, kosch], ("fog",)),
             ("PhysDepth (attached)", ATTACHED, ("night", "fog")),
             ("PhysDepth Koschmieder (attached)", [*ATTACHED, kosch], ("fog",)),
+            ("PhysDepth (detached)", DETACHED, ("night", "fog")),
+            ("PhysDepth Koschmieder (detached)", [*DETACHED, kosch], ("fog",)),
             ("Model B (augment-only)", [*BASE, *AUGMENT], ("night", "fog")),
             ("PhysDepth (detached) + augment", [*DETACHED, *AUGMENT], ("night", "fog")),
             ("PhysDepth (attached) + augment", [*ATTACHED, *AUGMENT], ("night", "fog"))):
         for cond in conds:
             add("physics", label, ov, cond)
-    for label, ov in (("base (scratch)", BASE), ("PhysDepth (detached) (scratch)", DETACHED),
-                      ("PhysDepth (attached) (scratch)", ATTACHED)):
+    for label, ov in (("base (scratch)", BASE), ("PhysDepth (attached) (scratch)", ATTACHED),
+                      ("PhysDepth (detached) (scratch)", DETACHED)):
         r.append(Row("physics", label, tuple(ov), "night", scratch=True))
     for cond in ("night", "fog"):
         add("physics", "+PPM", ["model.use_ppm=true", "loss.rca=0"], cond)
@@ -137,12 +137,14 @@ CORE = ("night:main:base", "night:main:+PPM", "night:main:+PPM+RCA (PhysDepth)",
 
 
 # The experiment that decides, split as issue 14 asks: core rows on >= 3 seeds, extended rows
-# on seed 0 first.
+# on seed 0 first. With the local f(R), a detached RCA term reaches no parameter the depth
+# depends on (tests/test_physical_prior.py), so its depth is +PPM's: the attached variant is
+# the one through which the physics can pay, and carries the core rows.
 PHYSICS_CORE = tuple(f"{c}:physics:{label}" for c in ("night", "fog") for label in (
-    "base", "PhysDepth (detached)", "PhysDepth (attached)", "Model B (augment-only)",
-    "PhysDepth (detached) + augment")) + ("fog:physics:PhysDepth Koschmieder (detached)",
-                                           "night:physics:base (scratch)",
-                                           "night:physics:PhysDepth (detached) (scratch)")
+    "base", "PhysDepth (attached)", "PhysDepth (detached)", "Model B (augment-only)",
+    "PhysDepth (attached) + augment")) + ("fog:physics:PhysDepth Koschmieder (attached)",
+                                          "night:physics:base (scratch)",
+                                          "night:physics:PhysDepth (attached) (scratch)")
 
 
 def select(rows: str) -> list[Row]:

@@ -102,9 +102,10 @@ def test_every_rca_parameter_receives_a_gradient_at_the_default() -> None:
                         "ppm.local.residual.2.weight"}
     for name, g in rca.items():
         assert g is not None and float(g.abs().sum()) > 0, name
-    # Detached (the default): nothing of the depth network is trained by RCA.
-    decoder = [g for n, g in grads.items() if n.startswith("decoder.")]
-    assert all(g is None or float(g.abs().sum()) == 0 for g in decoder)
+    # Detached: nothing the depth depends on is trained by RCA — not the decoder, the encoder,
+    # nor the PPM backbone whose features the decoder fuses (f(R) reads R, not those features).
+    depth_path = [g for n, g in grads.items() if n.startswith(("decoder.", "encoder.", "ppm.backbone."))]
+    assert all(g is None or float(g.abs().sum()) == 0 for g in depth_path)
 
 
 def test_attached_rca_reaches_the_decoder_depth() -> None:
