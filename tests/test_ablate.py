@@ -25,9 +25,11 @@ def test_every_paper_table_has_rows_and_rows_differ() -> None:
     assert {r.condition for r in ROWS if r.table == "main"} == {"night", "fog", "day"}
     keys = [r.key for r in ROWS]
     assert len(keys) == len(set(keys))
-    overrides = [(r.condition, r.overrides) for r in ROWS]
-    assert len(overrides) == len(set(overrides))         # no two rows train the same thing
-    with pytest.raises(UserError, match="unknown table or condition"):
+    # No two rows of one experiment train the same thing (the physics table repeats some of
+    # the paper tables' settings from another start, at its own budget).
+    overrides = [(r.table == "physics", r.scratch, r.condition, r.overrides) for r in ROWS]
+    assert len(overrides) == len(set(overrides))
+    with pytest.raises(UserError, match="unknown table, condition or row"):
         select("main,nope")
 
 

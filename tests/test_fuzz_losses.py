@@ -76,14 +76,16 @@ def test_photometric_with_no_valid_pixel_is_zero_not_nan():
 @FUZZ
 @given(form=st.sampled_from(FORMS), f=st.sampled_from([0.0, 1e-9, 1e-3, 0.5, 1.0, 1.5]),
        mu=st.sampled_from([0.0, 1e-12, 1e-6, 0.05, 10.0, 1e6]),
-       lam=st.sampled_from([-50.0, 0.0, 1.0, 50.0]), seed=st.integers(0, 2**16))
-def test_rca_depth_and_loss_are_finite(form, f, mu, lam, seed):
+       lam=st.sampled_from([-50.0, 0.0, 1.0, 50.0]), airlight=st.sampled_from([1e-3, 0.5, 1.0]),
+       seed=st.integers(0, 2**16))
+def test_rca_depth_and_loss_are_finite(form, f, mu, lam, airlight, seed):
     g = torch.Generator().manual_seed(seed)
     shape = (2, 1, 5, 7)
     f_r = leaf(torch.where(torch.rand(shape, generator=g) > 0.5, torch.full(shape, f), torch.rand(shape, generator=g)))
     mu_t = leaf(torch.full(shape, mu))
     lam_t = leaf(torch.full(shape, lam))
-    d_r = rca_depth(f_r, mu_t, lam_t, form=form, max_depth=80.0)
+    a = torch.full((2, 1, 1, 1), airlight)     # the koschmieder form's airlight (ignored by the others)
+    d_r = rca_depth(f_r, mu_t, lam_t, form=form, max_depth=80.0, airlight=a)
     assert finite(d_r) and float(d_r.min()) >= 1e-3 - 1e-9 and float(d_r.max()) <= 80.0 + 1e-4
     d_es = leaf(torch.rand(shape, generator=g) * 1e3 + 1e-6)
     valid = (f_r > 1e-3) & (f_r < 1.0)

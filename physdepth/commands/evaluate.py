@@ -86,18 +86,14 @@ def open_dataset(args: argparse.Namespace, size: tuple[int, int]):
     return dataset
 
 
-def check_output_file(path: str | None) -> None:
-    """Fail before the (long) evaluation when the output path can never be written."""
-    if path and Path(path).is_dir():
-        raise UserError(f"--json {path}: is a folder, expected a file path")
-
-
 def run(args: argparse.Namespace) -> int:
     from ..eval.evaluate import evaluate, format_table
     from ..inference import load
     from ..io import write_json_atomic
 
-    check_output_file(args.json)
+    if args.json:   # before the (long) evaluation: a path that can never be written is refused now
+        from ..io import check_output_file
+        check_output_file(args.json, "--json")
     if args.batch_size < 1:
         raise UserError(f"--batch-size must be >= 1, got {args.batch_size}")
     if bool(args.checkpoint) == bool(args.model):

@@ -110,9 +110,10 @@ def load_models(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io import atomic_path, write_json_atomic
+    from ..io import atomic_path, check_output_dir, write_json_atomic
     from ..study import (DEFAULT_BETAS, attenuation_study, format_study, parse_airlight,
                          parse_betas, plot_study)
+    check_output_dir(args.out, "--out")  # before any model loads
 
     betas = parse_betas(args.betas) if args.betas is not None else list(DEFAULT_BETAS)
     airlight = parse_airlight(args.airlight)
