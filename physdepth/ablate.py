@@ -375,7 +375,7 @@ def _stat(values: list[float]) -> str:
         return "–"
     if len(values) == 1:
         return f"{values[0]:.4f}"
-    return f"{np.mean(values):.4f} ± {np.std(values):.4f}"
+    return f"{np.mean(values):.4f} ± {np.std(values, ddof=1):.4f}"
 
 
 def _collapsed(result: dict, constant_abs_rel: float | None) -> bool:
@@ -414,7 +414,7 @@ def format_report(results: list[dict], budget: Budget,
              f"({budget.sequences} sequences × {budget.frames} frames "
              f"per condition, seed 1000), {budget.eval_images} val / test images, study on "
              f"{budget.study_images} test images, β = 0…0.05 (11 levels). Metrics: median scaling, 0.001–80 m. "
-             "Values with ± are mean ± std over seeds; Cov is averaged over the seeds that did not "
+             "Values with ± are mean ± sample std (ddof = 1) over seeds; Cov is averaged over the seeds that did not "
              "collapse to a constant map (`collapsed`), for which it is undefined.", ""]
     for (table, cond), rows in groups.items():
         lines += [f"### {TABLE_TITLES.get(table, table)} — {cond}", "",
