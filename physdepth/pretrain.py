@@ -192,7 +192,6 @@ def pretrain(out: str | Path, model_cfg=None, budget: PretrainBudget | None = No
         "final_silog": {"base": sum(a for a, _ in tail) / len(tail), "ppm": sum(b for _, b in tail) / len(tail)},
         "day_val_abs_rel_before": before, "day_val_abs_rel_after": after,
         "files": {k: str(v.name) for k, v in files.items()},
-        "overrides": [f"model.{k}={v}" for k, v in files.items()],
     }
     from .io import write_json_atomic
     write_json_atomic(out / "pretrain.json", summary)

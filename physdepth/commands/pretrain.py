@@ -35,5 +35,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"pretrained {args.steps} steps in {summary['wall_seconds']:.0f} s "
           f"({summary['cpu_seconds']:.0f} CPU s): day val abs_rel base {b['base']:.3f} → {a['base']:.3f}, "
           f"PPM (red) {b['ppm']:.3f} → {a['ppm']:.3f}")
-    print("start a run from it with: " + " ".join(summary["overrides"]))
+    from ..pretrain import pretrained_overrides
+    print("start a run from it with: " + " ".join(pretrained_overrides(args.out)))
     return 0
