@@ -44,13 +44,7 @@ def _depth(frame: int, h: int = H, w: int = W) -> np.ndarray:
     return (4.0 + frame + 0.1 * c + 0.05 * r).astype(np.float32)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Intra-op threads only contend on the shared 2-core CI box (a 5x slowdown measured)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")   # tests/conftest.py
 
 
 @pytest.fixture(scope="module")
