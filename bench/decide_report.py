@@ -36,7 +36,10 @@ def main() -> None:
         refs = {"constant": {c: constant_reference(r, budget) for c, r in roots.items()},
                 "dcp": {c: dcp_reference(r, budget) for c, r in roots.items()}}
         write_json_atomic(refs_path, refs)
-    report = format_physics_report(results, TRANSFER_CONDITIONS, refs["constant"], refs["dcp"])
+    zero_shot = ROOT / "results" / "pretrained_zero_shot.json"     # bench/pretrained_zero_shot.py
+    start = ({c: v["test"] for c, v in json.loads(zero_shot.read_text()).items()}
+             if zero_shot.is_file() else None)
+    report = format_physics_report(results, TRANSFER_CONDITIONS, refs["constant"], refs["dcp"], start)
     write_json_atomic(ROOT / "results" / "decide_summary.json", {"references": refs, "results": results})
     plot_curves(results, ROOT.parent / "docs" / "decide_curves.png")
     print(report)

@@ -58,8 +58,11 @@ def verdict(deltas: list[float]) -> str:
 
 
 def format_physics_report(results: list[dict], splits: tuple[str, ...],
-                          constants: dict[str, dict], dcp: dict[str, dict] | None = None) -> str:
-    """Markdown tables of the physics rows, one per training condition."""
+                          constants: dict[str, dict], dcp: dict[str, dict] | None = None,
+                          start: dict[str, dict] | None = None) -> str:
+    """Markdown tables of the physics rows, one per training condition; beside them the
+    references: a constant map, the dark-channel prior and (``start``) the pretrained start
+    before any self-supervised step, each as {split: metrics}."""
     rows: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for r in results:
         if r["table"] == "physics":
@@ -86,7 +89,8 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
             if not is_ref and deltas:
                 verdicts.append(f"- {label} ({'vs base (scratch)' if '(scratch)' in label else 'vs base'}): "
                                 f"{verdict(deltas)}")
-        refs = [("constant depth", constants)] + ([("dark-channel prior (no training)", dcp)] if dcp else [])
+        refs = ([("constant depth", constants)] + ([("dark-channel prior (no training)", dcp)] if dcp else [])
+                + ([("day-pretrained start, before self-supervision", start)] if start else []))
         for name, table in refs:
             cells = " | ".join(f"{table[s]['abs_rel']:.3f}" if s in table else "–" for s in splits)
             lines.append(f"| *{name}* | – | {cells} | – | – | – |")
