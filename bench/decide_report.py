@@ -37,11 +37,12 @@ def main() -> None:
                 "dcp": {c: dcp_reference(r, budget) for c, r in roots.items()}}
         write_json_atomic(refs_path, refs)
     zero_shot = ROOT / "results" / "pretrained_zero_shot.json"     # bench/pretrained_zero_shot.py
-    start = ({c: v["test"] for c, v in json.loads(zero_shot.read_text()).items()}
-             if zero_shot.is_file() else None)
+    shots = json.loads(zero_shot.read_text()) if zero_shot.is_file() else {}
+    start = {c: v["test"] for c, v in shots.items()} or None
     report = format_physics_report(results, TRANSFER_CONDITIONS, refs["constant"], refs["dcp"], start)
     write_json_atomic(ROOT / "results" / "decide_summary.json", {"references": refs, "results": results})
-    plot_curves(results, ROOT.parent / "docs" / "decide_curves.png")
+    plot_curves(results, ROOT.parent / "docs" / "decide_curves.png",
+                {c: v["val"]["abs_rel"] for c, v in shots.items()})
     print(report)
     if args.out:
         Path(args.out).write_text(report)

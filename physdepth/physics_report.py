@@ -98,8 +98,10 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
     return "\n".join(lines)
 
 
-def plot_curves(results: list[dict], path: str | Path) -> Path:
-    """Val abs_rel against step for every physics run (one panel per training condition)."""
+def plot_curves(results: list[dict], path: str | Path,
+                start_val: dict[str, float] | None = None) -> Path:
+    """Val abs_rel against step for every physics run (one panel per training condition);
+    ``start_val`` ({condition: val abs_rel}) draws the pretrained start at step 0."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -117,6 +119,9 @@ def plot_curves(results: list[dict], path: str | Path) -> Path:
                     color=colours[r["label"]], alpha=0.85,
                     label=r["label"] if r["seed"] == min(x["seed"] for x in runs
                                                          if x["label"] == r["label"] and x["condition"] == cond) else None)
+        if start_val and cond in start_val:
+            ax.axhline(start_val[cond], color="grey", ls="--", lw=1,
+                       label="day-pretrained start (step 0)")
         ax.set_title(f"trained on {cond}: val abs_rel during training")
         ax.set_xlabel("step")
         ax.set_ylabel("val abs_rel (median scaled)")

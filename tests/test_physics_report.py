@@ -1,0 +1,47 @@
+"""The deciding experiment's report: intervals, verdicts, tables and curves from run records."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from physdepth.physics_report import format_physics_report, mean_ci, plot_curves, verdict
+
+
+def _run(label: str, seed: int, cond: str, test: float, d_r: float | None = None) -> dict:
+    r = {"table": "physics", "label": label, "seed": seed, "condition": cond,
+         "test": {"abs_rel": test}, "study": {"score": 0.5, "n_scored": 4},
+         "transfer": {"fog": {"abs_rel": test + 0.2}},
+         "curve": [{"step": 249, "val_abs_rel": test + 0.05}, {"step": 499, "val_abs_rel": test}]}
+    if d_r is not None:
+        r["d_r"] = {"test": {"abs_rel": d_r}}
+    return r
+
+
+def test_mean_ci_uses_the_sample_std_and_t_quantile() -> None:
+    mean, half = mean_ci([1.0, 2.0, 3.0])
+    assert mean == 2.0 and half == pytest.approx(4.303 * 1.0 / math.sqrt(3))   # sd (ddof=1) = 1
+    assert mean_ci([0.4]) == (0.4, None)
+
+
+def test_verdict_reads_the_interval() -> None:
+    assert verdict([-0.05, -0.06, -0.04]).startswith("better than base")
+    assert verdict([0.05, 0.06, 0.04]).startswith("worse than base")
+    assert verdict([-0.05, 0.06, 0.0]).startswith("not distinguishable")
+    assert "no verdict" in verdict([-0.05])
+
+
+def test_report_pairs_rows_with_base_by_seed_and_lists_references(tmp_path) -> None:
+    results = [_run("base", 0, "night", 0.50), _run("base", 1, "night", 0.60),
+               _run("PhysDepth (attached)", 1, "night", 0.55, d_r=0.7),
+               _run("PhysDepth (attached)", 0, "night", 0.45, d_r=0.8),
+               {**_run("other table", 0, "night", 0.1), "table": "main"}]
+    refs = {"night": {"abs_rel": 0.68}, "fog": {"abs_rel": 0.69}}
+    text = format_physics_report(results, ("night", "fog"), refs, start={"night": {"abs_rel": 0.49}})
+    row = next(line for line in text.splitlines() if line.startswith("| PhysDepth (attached)"))
+    assert "| 0,1 |" in row and "0.500 ± " in row and "0.750 ± " in row    # test mean, d_R mean
+    assert row.rstrip().endswith("-0.050 ± 0.000 |")                       # paired: −0.05, −0.05
+    assert "better than base" in text and "other table" not in text
+    assert "*constant depth* | – | 0.680 | 0.690 |" in text and "0.490 | – |" in text
+    png = plot_curves(results, tmp_path / "curves.png", {"night": 0.6})
+    assert png.stat().st_size > 1000
