@@ -27,12 +27,13 @@ def mean_ci(values: list[float]) -> tuple[float, float | None]:
     return mean, _T95.get(n - 1, 1.96) * sd / math.sqrt(n)
 
 
-def _fmt(values: list[float]) -> str:
+def _fmt(values: list[float], signed: bool = False) -> str:
     values = [v for v in values if v is not None]
     if not values:
         return "–"
     mean, half = mean_ci(values)
-    return f"{mean:.3f}" if half is None else f"{mean:.3f} ± {half:.3f}"
+    text = f"{mean:+.3f}" if signed else f"{mean:.3f}"
+    return text if half is None else f"{text} ± {half:.3f}"
 
 
 def _test(result: dict, split: str) -> float | None:
@@ -81,7 +82,7 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
             ref = scratch_base if "(scratch)" in label else base
             deltas = [r["test"]["abs_rel"] - ref[r["seed"]] for r in rs if r["seed"] in ref]
             is_ref = label in ("base", "base (scratch)")
-            delta = "reference" if is_ref else (_fmt(deltas) if deltas else "–")
+            delta = "reference" if is_ref else (_fmt(deltas, signed=True) if deltas else "–")
             cells = " | ".join(_fmt([_test(r, s) for r in rs]) for s in splits)
             lines.append(f"| {label} | {','.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} | "
                          f"{cells} | {_fmt([_d_r(r) for r in rs])} | "

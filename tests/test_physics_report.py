@@ -40,7 +40,7 @@ def test_report_pairs_rows_with_base_by_seed_and_lists_references(tmp_path) -> N
     text = format_physics_report(results, ("night", "fog"), refs, start={"night": {"abs_rel": 0.49}})
     row = next(line for line in text.splitlines() if line.startswith("| PhysDepth (attached)"))
     assert "| 0,1 |" in row and "0.500 ± " in row and "0.750 ± " in row    # test mean, d_R mean
-    assert row.rstrip().endswith("-0.050 ± 0.000 |")                       # paired: −0.05, −0.05
+    assert row.rstrip().endswith("-0.050 ± 0.000 |")                       # paired: −0.05, −0.05 (signed)
     assert "better than base" in text and "other table" not in text
     assert "*constant depth* | – | 0.680 | 0.690 |" in text and "0.490 | – |" in text
     png = plot_curves(results, tmp_path / "curves.png", {"night": 0.6})
