@@ -54,13 +54,16 @@ def _rows() -> list[Row]:
     add = lambda table, label, ov, cond="night": r.append(Row(table, label, tuple(ov), cond))  # noqa: E731
     # The experiment that decides (issue 14): from the pretrained start, scored on every
     # transfer split. Ordered by what the verdict rests on, so that a run cut short has it.
-    kosch = "loss.rca_form=koschmieder"
+    # The Koschmieder inversion needs I0 = exp(gλ − 1) below the airlight (objects darker than
+    # the fog): at λ = 1 (I0 = 1.48) almost no pixel inverts and the RCA mask is empty
+    # (measured: the first fog run's valid fraction was 0.0). λ = −0.15 starts I0 at 0.30.
+    kosch = ["loss.rca_form=koschmieder", "model.fixed_lambda=-0.15"]
     for label, ov, conds in (
             ("base", BASE, ("night", "fog")),
             ("PhysDepth (attached)", ATTACHED, ("night", "fog")),
-            ("PhysDepth Koschmieder (attached)", [*ATTACHED, kosch], ("fog",)),
+            ("PhysDepth Koschmieder I0<A (attached)", [*ATTACHED, *kosch], ("fog",)),
             ("PhysDepth (detached)", DETACHED, ("night", "fog")),
-            ("PhysDepth Koschmieder (detached)", [*DETACHED, kosch], ("fog",)),
+            ("PhysDepth Koschmieder I0<A (detached)", [*DETACHED, *kosch], ("fog",)),
             ("Model B (augment-only)", [*BASE, *AUGMENT], ("night", "fog")),
             ("PhysDepth (detached) + augment", [*DETACHED, *AUGMENT], ("night", "fog")),
             ("PhysDepth (attached) + augment", [*ATTACHED, *AUGMENT], ("night", "fog"))):
@@ -142,7 +145,7 @@ CORE = ("night:main:base", "night:main:+PPM", "night:main:+PPM+RCA (PhysDepth)",
 # the one through which the physics can pay, and carries the core rows.
 PHYSICS_CORE = tuple(f"{c}:physics:{label}" for c in ("night", "fog") for label in (
     "base", "PhysDepth (attached)", "PhysDepth (detached)", "Model B (augment-only)",
-    "PhysDepth (attached) + augment")) + ("fog:physics:PhysDepth Koschmieder (attached)",
+    "PhysDepth (attached) + augment")) + ("fog:physics:PhysDepth Koschmieder I0<A (attached)",
                                           "night:physics:base (scratch)",
                                           "night:physics:PhysDepth (attached) (scratch)")
 

@@ -289,3 +289,20 @@ def test_study_takes_the_dark_channel_reference(tmp_path) -> None:
                  "--max-images", "2", "--betas", "0,0.05", "--no-progress", "--out", str(tmp_path / "s")]) == 0
     study = json.loads((tmp_path / "s" / "study.json").read_text())
     assert "dcp" in json.dumps(study)
+
+
+def test_koschmieder_rows_start_with_most_of_a_fog_frame_in_the_rca_mask() -> None:
+    """At λ = 1 the start's I0 = 1.48 lies above any airlight and nearly no pixel inverts (the
+    first fog run trained on an empty mask); the ablation's Koschmieder rows start I0 below A."""
+    from physdepth.ablate import ROWS
+    from physdepth.data.synthetic import SyntheticDataset
+    row = next(r for r in ROWS if "Koschmieder" in r.label and "attached" in r.label)
+    ds = SyntheticDataset("fog", "train", num_samples=4, height=64, width=128, seed=3, with_sources=False)
+    x = torch.stack([ds[i]["image"] for i in range(4)])
+    fractions = {}
+    for name, overrides in (("row", list(row.overrides)), ("lambda=1", ["loss.rca_form=koschmieder"])):
+        model = build_model(apply_overrides(Config(), overrides)).eval()
+        with torch.no_grad():
+            out = model(x)
+        fractions[name] = float(rca_valid(out.d_r, out.f_r).float().mean())
+    assert fractions["row"] > 0.5 and fractions["lambda=1"] < 0.1, fractions
