@@ -140,14 +140,14 @@ CORE = ("night:main:base", "night:main:+PPM", "night:main:+PPM+RCA (PhysDepth)",
 
 
 # The experiment that decides, split as issue 14 asks: core rows on >= 3 seeds, extended rows
-# on seed 0 first. With the local f(R), a detached RCA term reaches no parameter the depth
-# depends on (tests/test_physical_prior.py), so its depth is +PPM's: the attached variant is
-# the one through which the physics can pay, and carries the core rows.
+# on seed 0 first. Which RCA variant the core carries was chosen on val at seed 0 (issue 14:
+# "detached or not, whichever val at seed 0 prefers"): night val abs_rel 0.354 detached against
+# 0.603 attached (bench/results/decide/*-s0.json), so the detached default is repeated and the
+# attached variant stays at seed 0. With the local f(R), a detached RCA term reaches no
+# parameter the depth depends on (tests/test_physical_prior.py): its depth gain is the PPM's.
 PHYSICS_CORE = tuple(f"{c}:physics:{label}" for c in ("night", "fog") for label in (
-    "base", "PhysDepth (attached)", "PhysDepth (detached)", "Model B (augment-only)",
-    "PhysDepth (attached) + augment")) + ("fog:physics:PhysDepth Koschmieder I0<A (attached)",
-                                          "night:physics:base (scratch)",
-                                          "night:physics:PhysDepth (attached) (scratch)")
+    "base", "PhysDepth (detached)", "Model B (augment-only)", "PhysDepth (detached) + augment")) + (
+    "night:physics:base (scratch)", "night:physics:PhysDepth (detached) (scratch)")
 
 
 def select(rows: str) -> list[Row]:

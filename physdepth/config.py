@@ -27,6 +27,7 @@ class ModelConfig:
     decoder_weights: str | None = None         # local .safetensors of the depth decoder (physdepth pretrain)
     neck_dim: int = 192                        # UniDepth-style neck width (1024 in paper presets)
     decoder_channels: list[int] = field(default_factory=lambda: [16, 24, 48, 64, 96])
+    decoder_block: str = "conv"                # conv: 3x3 convolutions (Monodepth2) | dw: 1x1 + depthwise 3x3
     attention_heads: int = 4
     num_scales: int = 4                        # multi-scale outputs (1, 1/2, 1/4, 1/8)
     use_ppm: bool = True                       # False: the base MDE model alone
@@ -34,6 +35,7 @@ class ModelConfig:
     ppm_encoder: str = "convnext_atto"
     ppm_weights: str | None = None
     ppm_channels: str = "R"                    # R, G, B, RG, RB, GB, RGB
+    ppm_resolution: str = "full"               # full | half: the ConvNeXt on the 2x2-pooled red channel
     ppm_input: str = "fr"                      # "fr": learned f(R) (identity at init); "r": raw R
     fr_head: str = "local"                     # local: tone curve + 5x5 residual | wide: head on stride-8 features
     mu_mode: str = "global"                    # fixed | global (one learnable scalar) | pixel (a map)
@@ -98,6 +100,12 @@ class TrainConfig:
                                                # a scalar ~lr a step, 2e-4 would barely move them
     max_steps: int = 600
     seed: int = 0
+    # Torch intra-op CPU threads (0: torch's default, one per core). Part of what a run's numbers
+    # depend on: the thread count changes the order of float sums, so 1 and 2 threads diverge.
+    threads: int = 0
+    # torch.use_deterministic_algorithms in warn-only mode (Lightning's deterministic="warn"):
+    # CUDA ops without a deterministic kernel warn instead of stopping the run.
+    deterministic: bool = True
     checkpoint_every: int = 100
     val_every: int = 0                         # steps between validations; 0: 10 × checkpoint_every
     log_every: int = 10

@@ -127,7 +127,8 @@ def pretrain(out: str | Path, model_cfg=None, budget: PretrainBudget | None = No
     base = PhysDepth(base_cfg)
     if not isinstance(base.encoder, HierarchicalEncoder):
         raise UserError(f"pretrain: encoder {cfg.encoder!r} is a ViT; pretraining covers CNN encoders")
-    ppm = PhysicalPriorModule(encoder=cfg.ppm_encoder, channels=cfg.ppm_channels, rca_outputs=False)
+    ppm = PhysicalPriorModule(encoder=cfg.ppm_encoder, channels=cfg.ppm_channels, rca_outputs=False,
+                              resolution=cfg.ppm_resolution)
     red_head = RedDepthHead(ppm.feature_channels, max_depth=cfg.max_depth)
     params = [*base.encoder.parameters(), *base.neck.parameters(), *base.attention.parameters(),
               *base.decoder.parameters(), *ppm.parameters(), *red_head.parameters()]

@@ -340,3 +340,86 @@ def test_pose_of_an_earlier_source_is_the_inverse_of_the_forward_estimate():
     T_f = pose_vec_to_matrix(ax_f[:, 0], tr_f[:, 0])
     T_i = pose_vec_to_matrix(ax_i[:, 0], tr_i[:, 0])
     assert torch.allclose(T_f @ T_i, torch.eye(4).expand(1, 4, 4), atol=1e-6)
+
+
+# --- lean options (issue 16): depthwise decoder, PPM on the half-size red channel, folding ---
+
+def _forward_flops(model: torch.nn.Module, x: torch.Tensor, prefix: str = "") -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        model(x)
+    if not prefix:
+        return counter.get_total_flops()
+    return sum(sum(c.values()) for k, c in counter.get_flop_counts().items() if k.endswith(prefix))
+
+
+def test_depthwise_decoder_keeps_the_zero_start_and_cuts_the_work() -> None:
+    """decoder_block=dw: the fused PPM channels still start at zero weight (the untrained model
+    is its base) and still learn, every parameter gets a gradient, and the decoder does under a
+    quarter of the 3x3 decoder's FLOPs."""
+    import dataclasses
+    torch.manual_seed(0)
+    model = create_model("tiny", decoder_block="dw").train()
+    x = _images(2, 64, 96)
+    ref = model(x).depth
+    handle = model.ppm.register_forward_hook(lambda mod, inp, out: dataclasses.replace(
+        out, features=[f + 5.0 * torch.randn_like(f) for f in out.features]))
+    perturbed = model(x)
+    handle.remove()
+    torch.testing.assert_close(perturbed.depth, ref, rtol=0, atol=0)
+    out = model(x)
+    (sum(d.mean() for d in out.disparities) + out.d_r.mean() / 80 + out.f_r.mean()).backward()
+    fused = model.decoder.merge_convs[1][0].weight               # the 1x1 of the stride-8 merge
+    assert fused.grad[:, -model.ppm.feature_channels[0]:].abs().sum() > 0
+    depth_path = [n for n, p in model.named_parameters() if p.grad is None and not n.startswith("pose_net")]
+    assert depth_path == []
+    x = _images(1, 96, 320)
+    dense = _forward_flops(create_model("tiny").eval(), x, ".decoder")
+    assert _forward_flops(model.eval(), x, ".decoder") < 0.25 * dense
+    with pytest.raises(UserError, match="decoder_block"):
+        create_model("tiny", decoder_block="sep")
+
+
+def test_half_resolution_ppm_gives_the_same_strides_for_a_fifth_of_the_work() -> None:
+    """ppm_resolution=half: stages 1-3 of the ConvNeXt on the 2x2-pooled red channel give
+    features at the image's strides 8, 16, 32 (non-multiple sizes too), f(R) stays at full
+    resolution, and the PPM costs under a quarter of the full-resolution one."""
+    torch.manual_seed(0)
+    half = PhysicalPriorModule(resolution="half").eval()
+    full = PhysicalPriorModule().eval()
+    x = _images(1, 70, 100)
+    with torch.no_grad():
+        out = half(x)
+    assert [tuple(f.shape[-2:]) for f in out.features] == [(12, 16), (6, 8), (3, 4)]
+    assert out.f_r.shape == (1, 1, 70, 100)
+    torch.testing.assert_close(out.f_r, x[:, :1].clamp(F_EPS, 1.0))   # identity at init
+    assert half.feature_channels == [c // 2 for c in full.feature_channels]
+    x = _images(1, 96, 320)
+    assert _forward_flops(half, x) < 0.25 * _forward_flops(full, x)
+    model = create_model("tiny", ppm_resolution="half").eval()
+    with torch.no_grad():
+        _check_depth_output(model(_images(2, 64, 96)), 2, 64, 96)
+    with pytest.raises(UserError, match="ppm_resolution"):
+        PhysicalPriorModule(resolution="quarter")
+
+
+def test_folding_a_reparameterisable_encoder_keeps_the_depth() -> None:
+    """A RepViT encoder folded for inference (fold_reparameterizable) computes the same depth
+    with fewer parameters; a ResNet is left untouched."""
+    from physdepth.models.reparam import fold_reparameterizable
+    torch.manual_seed(0)
+    model = create_model("tiny", encoder="repvit_m0_9", use_ppm=False).eval()
+    for m in model.modules():            # non-trivial norm statistics, so folding has work to do
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 1.5)
+    x = _images(1, 64, 96)
+    with torch.no_grad():
+        before = model(x).depth
+        n_before = sum(p.numel() for p in model.parameters())
+        folded = fold_reparameterizable(model)
+        after = folded(x).depth
+    assert sum(p.numel() for p in folded.parameters()) < n_before
+    torch.testing.assert_close(after, before, rtol=1e-4, atol=0)
+    resnet = create_model("tiny", use_ppm=False).eval()
+    assert fold_reparameterizable(resnet) is resnet

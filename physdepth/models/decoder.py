@@ -77,9 +77,20 @@ class AttentionBlock(nn.Module):
         return t.transpose(1, 2).reshape(b, c, h, w)
 
 
-def _conv(cin: int, cout: int) -> nn.Sequential:
+DECODER_BLOCKS = ("conv", "dw")
+
+
+def _conv(cin: int, cout: int, block: str = "conv") -> nn.Sequential:
+    """conv3x3 + ELU, or (``block="dw"``) its depthwise-separable form: a 1x1 then a depthwise
+    3x3 (about 1/9 + 1/cout of the work; the stride-1 and -2 stages dominate the decoder's).
+    The full convolution is the Sequential's first module either way, so the zero start of the
+    PPM input channels (below) addresses the same weight."""
     # Replicate padding: Monodepth2 pads by reflection to avoid border artefacts; replicate does
     # the same job and also works on 1-pixel-wide bottlenecks.
+    if block == "dw":
+        return nn.Sequential(nn.Conv2d(cin, cout, 1),
+                             nn.Conv2d(cout, cout, 3, padding=1, padding_mode="replicate", groups=cout),
+                             nn.ELU())
     return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, padding_mode="replicate"), nn.ELU())
 
 
@@ -97,13 +108,17 @@ class DepthDecoder(nn.Module):
             empty for the base model.
         channels: per-stage widths for strides 1, 2, 4, 8, 16 (Monodepth2: 16, 32, 64, 128, 256).
         num_scales: depth outputs at strides 1 .. 2^(num_scales-1).
+        block: "conv" (Monodepth2's 3x3 convolutions) or "dw" (1x1 then depthwise 3x3).
     """
 
     def __init__(self, in_channels: int, skip_channels: dict[int, int],
                  extra_channels: dict[int, int] | None = None,
                  channels: list[int] | tuple[int, ...] = (16, 32, 64, 128, 256),
-                 num_scales: int = 4, min_depth: float = 0.1, max_depth: float = 80.0) -> None:
+                 num_scales: int = 4, min_depth: float = 0.1, max_depth: float = 80.0,
+                 block: str = "conv") -> None:
         super().__init__()
+        if block not in DECODER_BLOCKS:
+            raise UserError(f"decoder_block={block!r}: must be one of {', '.join(DECODER_BLOCKS)}")
         extra_channels = dict(extra_channels or {})
         if len(channels) != 5 or min(channels) < 1:
             raise UserError(f"decoder_channels={list(channels)}: need 5 positive widths")
@@ -120,9 +135,9 @@ class DepthDecoder(nn.Module):
         self.merge_convs = nn.ModuleList()
         for i in range(4, -1, -1):
             stride = 2 ** i
-            self.up_convs.append(_conv(cin, channels[i]))
+            self.up_convs.append(_conv(cin, channels[i], block))
             skip = skip_channels.get(stride, 0) + extra_channels.get(stride, 0)
-            self.merge_convs.append(_conv(channels[i] + skip, channels[i]))
+            self.merge_convs.append(_conv(channels[i] + skip, channels[i], block))
             cin = channels[i]
         # Extra (PPM) features come last in each concatenation and start with zero weight: the
         # untrained model with the PPM predicts exactly what the base model does, so the fusion

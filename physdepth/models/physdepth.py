@@ -55,7 +55,7 @@ class PhysDepth(nn.Module):
         extra = dict(zip(self.ppm.feature_strides, self.ppm.feature_channels)) if self.ppm else {}
         skips = dict(zip(self.encoder.strides[:3], self.encoder.channels[:3]))
         self.decoder = DepthDecoder(cfg.neck_dim, skips, extra, dec, cfg.num_scales,
-                                    cfg.min_depth, cfg.max_depth)
+                                    cfg.min_depth, cfg.max_depth, cfg.decoder_block)
         for head in self.decoder.heads:
             init_depth_head(head, cfg.init_depth, cfg.min_depth, cfg.max_depth)
         if cfg.decoder_weights:

@@ -34,6 +34,7 @@ CHANNEL_SETS = ("R", "G", "B", "RG", "RB", "GB", "RGB")
 PARAM_MODES = ("fixed", "global", "pixel")
 INPUT_MODES = ("fr", "r")
 FR_HEADS = ("local", "wide")
+RESOLUTIONS = ("full", "half")
 _RGB_INDEX = {"R": 0, "G": 1, "B": 2}
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -130,26 +131,36 @@ class PhysicalPriorModule(nn.Module):
         mu_mode, lambda_mode: "fixed", "global" or "pixel", each on its own.
         fixed_mu, fixed_lambda: the fixed values, and the initial values of the other modes.
         rca_outputs: False builds the features only (no f(R), mu, lam, no parameters for them).
+        resolution: "full" (the paper: the ConvNeXt's stages 2-4 on the full-size red channel)
+            or "half" (stages 1-3 on the red channel average-pooled 2x2: the same strides 8, 16,
+            32 of the image, about a fifth of the work; f(R) stays at full resolution).
     """
 
     def __init__(self, encoder: str = "convnext_atto", weights: str | None = None,
                  channels: str = "R", input_mode: str = "fr", fr_head: str = "local",
                  mu_mode: str = "global", lambda_mode: str = "global",
-                 fixed_mu: float = 0.05, fixed_lambda: float = 1.0, rca_outputs: bool = True) -> None:
+                 fixed_mu: float = 0.05, fixed_lambda: float = 1.0, rca_outputs: bool = True,
+                 resolution: str = "full") -> None:
         super().__init__()
         self.index = channel_indices(channels)
         for what, value, known in (("ppm_input", input_mode, INPUT_MODES), ("fr_head", fr_head, FR_HEADS),
-                                   ("mu_mode", mu_mode, PARAM_MODES), ("lambda_mode", lambda_mode, PARAM_MODES)):
+                                   ("mu_mode", mu_mode, PARAM_MODES), ("lambda_mode", lambda_mode, PARAM_MODES),
+                                   ("ppm_resolution", resolution, RESOLUTIONS)):
             if value not in known:
                 raise UserError(f"{what}={value!r}: must be one of {', '.join(known)}")
         if not fixed_mu > MU_EPS:
             raise UserError(f"fixed_mu={fixed_mu}: must be > {MU_EPS}")
         self.channels, self.input_mode, self.fr_head = channels, input_mode, fr_head
         self.mu_mode, self.lambda_mode, self.rca_outputs = mu_mode, lambda_mode, rca_outputs
-        self.backbone = create_timm(encoder, weights, features_only=True, out_indices=(1, 2, 3),
+        self.resolution = resolution
+        self.input_stride = 2 if resolution == "half" else 1
+        stages = (0, 1, 2) if resolution == "half" else (1, 2, 3)
+        self.backbone = create_timm(encoder, weights, features_only=True, out_indices=stages,
                                     in_chans=len(self.index))
-        if list(self.backbone.feature_info.reduction()) != [8, 16, 32]:
-            raise UserError(f"ppm_encoder={encoder!r}: stages 2-4 must be at strides 8, 16, 32")
+        strides = [s * self.input_stride for s in self.backbone.feature_info.reduction()]
+        if strides != [8, 16, 32]:
+            raise UserError(f"ppm_encoder={encoder!r} at {resolution} resolution: its stages "
+                            f"{stages[0] + 1}-{stages[-1] + 1} must reach image strides 8, 16, 32 (got {strides})")
         # channels_last makes timm's ConvNeXt (1x1-conv MLPs, depthwise 7x7) ~20 % faster on CPU.
         self.backbone.to(memory_format=torch.channels_last)
         self.feature_channels = list(self.backbone.feature_info.channels())
@@ -185,7 +196,8 @@ class PhysicalPriorModule(nn.Module):
         return cls(encoder=cfg.ppm_encoder, weights=cfg.ppm_weights, channels=cfg.ppm_channels,
                    input_mode=cfg.ppm_input, fr_head=cfg.fr_head, mu_mode=cfg.mu_mode,
                    lambda_mode=cfg.lambda_mode, fixed_mu=cfg.fixed_mu,
-                   fixed_lambda=cfg.fixed_lambda, rca_outputs=rca_outputs)
+                   fixed_lambda=cfg.fixed_lambda, rca_outputs=rca_outputs,
+                   resolution=cfg.ppm_resolution)
 
     def physics_parameters(self) -> list[nn.Parameter]:
         """The global scalars of the RCA model (μ, λ, the tone curve's γ), which the trainer
@@ -218,7 +230,10 @@ class PhysicalPriorModule(nn.Module):
         """
         padded, size = pad_to_multiple(image, 32)
         red = self.select(padded)
-        x = ((red - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
+        x = (red - self.mean) / self.std
+        if self.input_stride > 1:
+            x = F.avg_pool2d(x, self.input_stride)
+        x = x.contiguous(memory_format=torch.channels_last)
         features = [f.contiguous() for f in self.backbone(x)]
         if not self.rca_outputs:
             return PPMOutput(features=features, red=crop_to(red, size))
