@@ -20,24 +20,12 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from common import interleaved, resnet18_host, set_threads, table, verdict, write_results
 
+from physdepth.ablate import SPEED_CANDIDATES
 from physdepth.models import create_model
 from physdepth.models.reparam import fold_reparameterizable
 
 HOST = "ResNet-18 (Monodepth2)"
-LEAN = dict(decoder_block="dw", ppm_resolution="half")
-# name -> tiny-preset overrides (with the PPM; each is also measured without it).
-CANDIDATES: dict[str, dict] = {
-    "tiny": {},
-    "tiny, PPM half": dict(ppm_resolution="half"),
-    "tiny, dw decoder": dict(decoder_block="dw"),
-    "mobilenetv4_conv_small, dw, PPM half": dict(encoder="mobilenetv4_conv_small", **LEAN),
-    "mobilenetv4_conv_small, dw, PPM zepto half": dict(encoder="mobilenetv4_conv_small",
-                                                       ppm_encoder="convnext_zepto_rms", **LEAN),
-    "efficientnet_lite0, dw, PPM half": dict(encoder="efficientnet_lite0", **LEAN),
-    "efficientvit_b0, dw, PPM half": dict(encoder="efficientvit_b0", **LEAN),
-    "fastvit_t8 (folded), dw, PPM half": dict(encoder="fastvit_t8", **LEAN),
-    "repvit_m0_9 (folded), dw, PPM half": dict(encoder="repvit_m0_9", **LEAN),
-}
+CANDIDATES = SPEED_CANDIDATES      # name -> tiny-preset overrides; each also runs without the PPM
 
 
 def depth_of(model: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
@@ -79,7 +67,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.quick:
         args.height, args.width, args.repeats = 64, 192, 1
-        args.only = args.only or ["tiny", "mobilenetv4_conv_small, dw, PPM half"]
+        args.only = args.only or ["tiny", "mobilenetv4_conv_small + dw + PPM half"]
     threads = set_threads(args.threads)
     torch.manual_seed(0)
     x = torch.rand(1, 3, args.height, args.width)

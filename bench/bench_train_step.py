@@ -1,12 +1,15 @@
 """Training step time: PhysDepth tiny vs base-only vs the ResNet-18 host, and the data-loading share.
 
     python bench/bench_train_step.py [--threads 1] [--repeats 3] [--loader-steps 6]
+                                     [--candidates NAME ...] [--default NAME]
 
 One step = depth forward + pose forward (two source frames) + full compute_losses + backward +
 Adam step, batch 4 at 96x320, on one fixed batch of the synthetic night set (so only the model is
 timed). The data-loading share is measured separately: a DataLoader (num_workers=1, as the
 trainer's default) feeds the PhysDepth step and the time the loop waits in next(loader) is
-compared with the step time (the worker renders while the step runs). Writes
+compared with the step time (the worker renders while the step runs). ``--candidates`` adds lean
+candidates of bench/bench_candidates.py (with the PPM), measured in the same interleaved rounds;
+``--default`` names the one the targets and the data share are about (default: tiny). Writes
 bench/results/train_step.json.
 """
 from __future__ import annotations
@@ -17,6 +20,7 @@ import time
 
 import torch
 
+from bench_candidates import CANDIDATES
 from common import interleaved, machine, set_threads, table, verdict, write_results
 
 from physdepth.config import Config, apply_preset
@@ -84,6 +88,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--loader-steps", type=int, default=6)
+    parser.add_argument("--candidates", nargs="*", default=[], choices=sorted(CANDIDATES))
+    parser.add_argument("--default", default="tiny", choices=sorted(CANDIDATES))
     args = parser.parse_args()
     threads = set_threads(args.threads)
     print(f"machine: {machine()}  (torch threads {threads}, {args.repeats} interleaved rounds)")
@@ -94,8 +100,12 @@ def main() -> None:
     batch = collate([data[i] for i in range(BATCH)])
     render_s = time.perf_counter() - t0
 
+    default = "PhysDepth tiny" if args.default == "tiny" else args.default
     steps = {"PhysDepth tiny": Step(make_config()),
              "base only (no PPM)": Step(make_config(use_ppm=False))}
+    for name in dict.fromkeys([*args.candidates, args.default]):
+        if name != "tiny":
+            steps[name] = Step(make_config(**CANDIDATES[name]))
     try:
         steps["ResNet-18 host"] = Step(make_config(host="resnet18", use_ppm=False))
     except (ImportError, ModuleNotFoundError) as exc:
@@ -107,8 +117,8 @@ def main() -> None:
              "vs_resnet18": s["median_s"] / base if "ResNet-18 host" in stats else None,
              "params_M": sum(p.numel() for p in steps[n].model.parameters()) / 1e6}
             for n, s in stats.items()]
-    share = loader_share(steps["PhysDepth tiny"], args.loader_steps)
-    tiny = stats["PhysDepth tiny"]["median_s"]
+    share = loader_share(steps[default], args.loader_steps)
+    tiny = stats[default]["median_s"]
     data_rows = [{"what": f"render one batch of {BATCH} (main process, no overlap)",
                   "ms": 1e3 * render_s, "of_step": render_s / tiny},
                  {"what": "wait in next(loader), num_workers=1 (median)",
@@ -117,23 +127,24 @@ def main() -> None:
                  {"what": "wait in next(loader), num_workers=1 (mean)",
                   "ms": 1e3 * share["wait_mean_s"],
                   "of_step": share["wait_mean_s"] / share["step_median_s"]},
-                 {"what": "PhysDepth step while the worker renders (median)",
+                 {"what": f"{default} step while the worker renders (median)",
                   "ms": 1e3 * share["step_median_s"], "of_step": share["step_median_s"] / tiny}]
     targets = [{"target": "data loading < 5 % of step (mean wait)",
                 "value": f"{100 * share['wait_mean_s'] / share['step_median_s']:.1f} %",
                 "verdict": verdict(share["wait_mean_s"] / share["step_median_s"], 0.05)}]
     if "ResNet-18 host" in stats:
         ratio = tiny / stats["ResNet-18 host"]["median_s"]
-        targets.insert(0, {"target": "tiny step <= 1.0x ResNet-18 host step",
+        targets.insert(0, {"target": f"{default} step <= 1.0x ResNet-18 host step",
                            "value": f"{ratio:.2f}x", "verdict": verdict(ratio, 1.0)})
     print(table(rows, ["model", "params_M", "median_ms", "min_ms", "vs_resnet18"],
                 f"Training step, batch {BATCH}, {H}x{W}, 2 sources, full losses, Adam"))
+    print(f"targets and data share for: {default}")
     print()
     print(table(data_rows, ["what", "ms", "of_step"], "Data loading (synthetic night)"))
     print()
     print(table(targets, ["target", "value", "verdict"], "Targets"))
     wall = time.perf_counter() - start
-    print(f"wrote {write_results('train_step', dict(threads=threads, rows=rows, data=data_rows, targets=targets, wall_s=wall))} in {wall:.0f} s")
+    print(f"wrote {write_results('train_step', dict(threads=threads, default=default, rows=rows, data=data_rows, targets=targets, wall_s=wall))} in {wall:.0f} s")
 
 
 if __name__ == "__main__":

@@ -48,6 +48,24 @@ class Row:
         return f"{self.condition}:{self.table}:{self.label}"
 
 
+# Lean-model candidates (issue 16): tiny-preset ModelConfig overrides, judged on latency
+# (bench/bench_candidates.py) and on night accuracy here (the `speed` table, from scratch).
+_LEAN = dict(decoder_block="dw", ppm_resolution="half")
+# Names carry no commas: `--rows` takes a comma list of row keys.
+SPEED_CANDIDATES: dict[str, dict[str, Any]] = {
+    "tiny": {},
+    "tiny + PPM half": dict(ppm_resolution="half"),
+    "tiny + dw decoder": dict(decoder_block="dw"),
+    "mobilenetv4_conv_small + dw + PPM half": dict(encoder="mobilenetv4_conv_small", **_LEAN),
+    "mobilenetv4_conv_small + dw + PPM zepto half": dict(encoder="mobilenetv4_conv_small",
+                                                       ppm_encoder="convnext_zepto_rms", **_LEAN),
+    "efficientnet_lite0 + dw + PPM half": dict(encoder="efficientnet_lite0", **_LEAN),
+    "efficientvit_b0 + dw + PPM half": dict(encoder="efficientvit_b0", **_LEAN),
+    "fastvit_t8 (folded) + dw + PPM half": dict(encoder="fastvit_t8", **_LEAN),
+    "repvit_m0_9 (folded) + dw + PPM half": dict(encoder="repvit_m0_9", **_LEAN),
+}
+
+
 def _rows() -> list[Row]:
     # Ordered by what the issue's claims rest on, so an interrupted run has the key rows first.
     r: list[Row] = []
@@ -105,6 +123,8 @@ def _rows() -> list[Row]:
     add("mu_lambda", "mu & lambda per-pixel", [*PHYSDEPTH, "model.mu_mode=pixel", "model.lambda_mode=pixel"])
     for g in (1.0, 2.0):
         add("g", f"g={g}", [*PHYSDEPTH, f"loss.g={g}"])
+    for name, model in SPEED_CANDIDATES.items():
+        add("speed", name, [*PHYSDEPTH, *(f"model.{k}={v}" for k, v in model.items())])
     return r
 
 
@@ -364,11 +384,12 @@ TABLE_TITLES = {
     "g": "g values; reference: g = 1.3938 = PhysDepth",
     "blds": "Cov of Model A / B / C (tab:blds_ablation): A = base, C = PhysDepth (main table)",
     "plugin": "Plug-in on a Monodepth2-style ResNet-18 host (tab:plug-in)",
+    "speed": "Lean candidates (issue 16), PhysDepth from scratch; latency: bench/bench_candidates.py",
 }
 
 
 # The row each table's other rows are compared with on the same seed.
-TABLE_REFERENCE = {"main": "base", "plugin": "ResNet-18 host alone", "physics": "base"}
+TABLE_REFERENCE = {"main": "base", "plugin": "ResNet-18 host alone", "physics": "base", "speed": "tiny"}
 
 
 def _stat(values: list[float]) -> str:

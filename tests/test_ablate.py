@@ -15,7 +15,7 @@ TOY = Budget(steps=2, height=32, width=96, batch_size=2, sequences=2, frames=5, 
 def test_every_paper_table_has_rows_and_rows_differ() -> None:
     tables = {r.table for r in ROWS}
     assert tables == {"physics", "main", "channel", "base_channel", "attenuation", "fr", "mu_lambda",
-                      "g", "blds", "plugin"}
+                      "g", "blds", "plugin", "speed"}
     mu_lambda = {r.label: r.overrides for r in ROWS if r.table == "mu_lambda"}
     assert any("model.mu_mode=fixed" in o and not any("lambda_mode" in x for x in o) for o in mu_lambda.values())
     assert any("model.lambda_mode=pixel" in o and not any("mu_mode" in x for x in o) for o in mu_lambda.values())
@@ -25,9 +25,10 @@ def test_every_paper_table_has_rows_and_rows_differ() -> None:
     assert {r.condition for r in ROWS if r.table == "main"} == {"night", "fog", "day"}
     keys = [r.key for r in ROWS]
     assert len(keys) == len(set(keys))
-    # No two rows of one experiment train the same thing (the physics table repeats some of
-    # the paper tables' settings from another start, at its own budget).
-    overrides = [(r.table == "physics", r.scratch, r.condition, r.overrides) for r in ROWS]
+    # No two rows of one experiment train the same thing (the physics and speed tables repeat
+    # some of the paper tables' settings at their own budget, the physics one from another start).
+    overrides = [(r.table if r.table in ("physics", "speed") else "", r.scratch, r.condition, r.overrides)
+                 for r in ROWS]
     assert len(overrides) == len(set(overrides))
     with pytest.raises(UserError, match="unknown table, condition or row"):
         select("main,nope")
