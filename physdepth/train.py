@@ -220,7 +220,8 @@ class PhysDepthModule(L.LightningModule):
                                    world=world, start=self.resume_step * d.batch_size * world)
         return torch.utils.data.DataLoader(
             dataset, batch_size=d.batch_size, sampler=sampler, num_workers=d.num_workers,
-            drop_last=True, persistent_workers=False, pin_memory=torch.cuda.is_available())
+            drop_last=True, persistent_workers=False, pin_memory=torch.cuda.is_available(),
+            generator=_loader_generator(t.seed, 0))
 
     def val_dataloader(self):
         d = self.cfg.data
@@ -231,7 +232,15 @@ class PhysDepthModule(L.LightningModule):
             return []
         from .data.triplets import collate_samples  # batches ground truth of mixed native sizes
         return torch.utils.data.DataLoader(dataset, batch_size=d.batch_size, num_workers=0,
-                                           collate_fn=collate_samples)
+                                           collate_fn=collate_samples,
+                                           generator=_loader_generator(self.cfg.train.seed, 1))
+
+
+def _loader_generator(seed: int, stream: int) -> torch.Generator:
+    """The RNG a DataLoader draws its workers' base seed from, one per loader. Without it every
+    new iterator (each validation pass) draws from torch's global RNG, which the training step's
+    flips and automask noise use: validating more often would then change the training run."""
+    return torch.Generator().manual_seed(seed * 1000 + stream)
 
 
 def _callbacks(cfg: Config, run_dir: Path, progress: bool) -> list:
@@ -253,6 +262,9 @@ def make_trainer(cfg: Config, run_dir: Path, progress: bool = True) -> L.Trainer
     if isinstance(devices, str) and devices.isdigit():
         devices = int(devices)
     val_every = max(1, min(t.max_steps, t.val_every or 10 * t.checkpoint_every))
+    # "warn": torch.use_deterministic_algorithms(True, warn_only=True). Every op of a CPU run
+    # here has a deterministic kernel (a strict run trains), so it only matters on CUDA.
+    deterministic: Any = "warn" if t.deterministic else False
     return L.Trainer(
         max_steps=t.max_steps, max_epochs=-1, accelerator=t.accelerator, devices=devices,
         strategy=t.strategy, num_nodes=t.num_nodes, precision=t.precision,
@@ -263,18 +275,23 @@ def make_trainer(cfg: Config, run_dir: Path, progress: bool = True) -> L.Trainer
         enable_progress_bar=progress, num_sanity_val_steps=0,
         val_check_interval=val_every, check_val_every_n_epoch=None,
         limit_val_batches=max(1, math.ceil(cfg.data.val_samples / cfg.data.batch_size)),
-        enable_model_summary=False, default_root_dir=run_dir)
+        enable_model_summary=False, default_root_dir=run_dir, deterministic=deterministic)
 
 
 def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool = True) -> Path:
     """Train (or resume) a run in `run_dir`; returns the path of the final weights
-    (`run_dir/model.safetensors`, written by rank 0)."""
+    (`run_dir/model.safetensors`, written by rank 0).
+
+    Sets torch's thread count to `train.threads` for the process (0 leaves torch's default):
+    at a fixed count, seed and config a CPU run is bit-reproducible (docs/interfaces.md)."""
     from .checkpoint import save_weights
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     last = run_dir / "checkpoints" / "last.ckpt"
     if resume and not last.is_file():
         raise UserError(f"--resume: no checkpoint to resume from at {last}")
+    from .reproducibility import apply_threads
+    apply_threads(cfg.train.threads)  # before any weight exists: init and training share it
     L.seed_everything(cfg.train.seed, workers=True, verbose=False)
     (run_dir / "config.yaml").write_text(cfg.to_yaml())
     module = PhysDepthModule(cfg.to_dict())

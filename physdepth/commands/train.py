@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
+import time
 from pathlib import Path
+from typing import Any
 
 from ..config import Config, ConfigError, apply_overrides, apply_preset, load_config
 from ..errors import UserError
@@ -23,6 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int)
     p.add_argument("--width", type=int)
     p.add_argument("--seed", type=int)
+    p.add_argument("--threads", type=int,
+                   help="torch CPU threads (default: torch's, one per core); results depend on it")
     p.add_argument("--accelerator", help="cpu | gpu | auto (Lightning)")
     p.add_argument("--devices", help="number of devices, e.g. 2 (Lightning)")
     p.add_argument("--strategy", help="auto | ddp | ddp_spawn | fsdp (Lightning)")
@@ -43,6 +46,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
         flags = {("data", "spec"): args.data, ("train", "max_steps"): args.max_steps,
                  ("data", "batch_size"): args.batch_size, ("data", "height"): args.height,
                  ("data", "width"): args.width, ("train", "seed"): args.seed,
+                 ("train", "threads"): getattr(args, "threads", None),
                  ("train", "accelerator"): args.accelerator, ("train", "devices"): args.devices,
                  ("train", "strategy"): args.strategy, ("train", "num_nodes"): args.num_nodes,
                  ("train", "precision"): args.precision}
@@ -65,6 +69,8 @@ def validate(cfg: Config) -> None:
         raise UserError(f"data.height/width={d.height}x{d.width}: must be at least 32x32")
     if not t.lr > 0:
         raise UserError(f"train.lr={t.lr}: must be positive")
+    if t.threads < 0:
+        raise UserError(f"train.threads={t.threads}: must be 0 (torch's default) or positive")
     from ..data.registry import parse_spec
     parse_spec(d.spec)
 
@@ -72,6 +78,7 @@ def validate(cfg: Config) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..train import fit
     from ..io import check_output_dir
+    started = time.monotonic()
     cfg = config_from_args(args)
     run_dir = check_output_dir(args.out, "--out")
     ckpts = run_dir / "checkpoints"
@@ -85,22 +92,43 @@ def run(args: argparse.Namespace) -> int:
           f"{cfg.data.width}x{cfg.data.height}, batch {cfg.data.batch_size}, {cfg.train.max_steps} steps "
           f"→ {run_dir}")
     from ..train import NonFiniteLossError
+    fit_start = time.monotonic()
     try:
         weights = fit(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
     except NonFiniteLossError as exc:
         raise UserError(f"{exc} (resume with --resume from {run_dir / 'checkpoints' / 'last.ckpt'})") from None
+    train_s = time.monotonic() - fit_start
     import lightning.fabric.utilities.rank_zero as rz
     if getattr(rz.rank_zero_only, "rank", 0) != 0:
         return 0
     print(f"weights: {weights}")
     if not args.no_eval:
-        evaluate_run(run_dir, cfg)
+        import torch
+        record = {"threads": torch.get_num_threads(), "train_s": train_s, "started": started,
+                  "resumed": bool(args.resume), "global_step": _global_step(weights)}
+        evaluate_run(run_dir, cfg, record)
     return 0
 
 
-def evaluate_run(run_dir: Path, cfg: Config) -> dict:
+def _global_step(weights: Path) -> int | None:
+    """The step count the final weights were saved at (their metadata), None if unreadable."""
+    try:
+        from safetensors import safe_open
+        with safe_open(str(weights), framework="pt") as f:
+            return int((f.metadata() or {}).get("global_step"))
+    except (OSError, TypeError, ValueError):
+        return None
+
+
+def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = None) -> dict:
     """Evaluate the finished run on the test split, print the table, write metrics.json and a
-    few colour-mapped predictions under run_dir/predictions."""
+    few colour-mapped predictions under run_dir/predictions.
+
+    ``record`` ({"threads", "train_s", "started" (time.monotonic()), "resumed", "global_step"})
+    describes the training just done: metrics.json then holds under "run" what the numbers
+    depend on (seed, threads, workers, deterministic flag, versions, machine, resolved config)
+    and the wall time (physdepth.reproducibility.run_record).
+    """
     import numpy as np
 
     from ..data.registry import build_dataset, default_protocol
@@ -123,6 +151,11 @@ def evaluate_run(run_dir: Path, cfg: Config) -> dict:
     result = evaluate(predictor, dataset, protocol, batch_size=cfg.data.batch_size)
     print(format_table(result, protocol))
     summary = result.to_dict()
+    if record is not None:
+        from ..reproducibility import run_record
+        summary["run"] = run_record(cfg.to_dict(), threads=record["threads"], train_s=record["train_s"],
+                                    total_s=time.monotonic() - record["started"],
+                                    resumed=record["resumed"], global_step=record["global_step"])
     write_json_atomic(run_dir / "metrics.json", summary)
     pred_dir = run_dir / "predictions"
     for i in range(min(cfg.train.predictions_to_write, len(dataset))):
