@@ -126,30 +126,31 @@ class PhysDepthModule(L.LightningModule):
         self.log_dict({f"train/{k}": v for k, v in result["terms"].items()}, batch_size=bs)
         return loss
 
-    def validation_step(self, batch: dict, batch_idx: int) -> None:
+    def _val_abs_rel(self, pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, float | None]:
+        """One (1, H, W) prediction resized (bilinear) to its (1, Hg, Wg) ground truth, and its
+        abs_rel there (None where the map has no valid ground truth)."""
         from .eval.metrics import depth_metrics
+        if pred.shape[-2:] != gt.shape[-2:]:
+            pred = torch.nn.functional.interpolate(pred[None], size=gt.shape[-2:], mode="bilinear",
+                                                   align_corners=False)[0]
+        m = depth_metrics(pred[0].float().cpu().numpy(), gt[0].float().cpu().numpy(),
+                          max_depth=self.cfg.train.eval_max_depth)
+        return pred, None if m is None else m["abs_rel"]
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
         output = self.model(batch["image"])
         depths, d_rs = output.depth, getattr(output, "d_r", None)
         # (B, 1, Hg, Wg), or a list of (1, Hg, Wg) where native GT sizes differ (collate_samples)
         values, physics = [], []
         for i, (depth, gt) in enumerate(zip(depths, batch["depth"])):
             if d_rs is not None:  # how much depth the red channel's physics carries on its own
-                d_r = d_rs[i]
-                if d_r.shape[-2:] != gt.shape[-2:]:
-                    d_r = torch.nn.functional.interpolate(d_r[None], size=gt.shape[-2:], mode="bilinear",
-                                                          align_corners=False)[0]
-                m = depth_metrics(d_r[0].float().cpu().numpy(), gt[0].float().cpu().numpy(),
-                                  max_depth=self.cfg.train.eval_max_depth)
-                if m is not None:
-                    physics.append(m["abs_rel"])
-            if depth.shape[-2:] != gt.shape[-2:]:
-                depth = torch.nn.functional.interpolate(depth[None], size=gt.shape[-2:], mode="bilinear",
-                                                        align_corners=False)[0]
+                _, score = self._val_abs_rel(d_rs[i], gt)
+                if score is not None:
+                    physics.append(score)
+            depth, score = self._val_abs_rel(depth, gt)
             self._val_log_depth.append(depth.detach().float().clamp(min=1e-6).log().flatten().cpu())
-            m = depth_metrics(depth[0].float().cpu().numpy(), gt[0].float().cpu().numpy(),
-                              max_depth=self.cfg.train.eval_max_depth)
-            if m is not None:
-                values.append(m["abs_rel"])
+            if score is not None:
+                values.append(score)
         if values:
             self.log("val/abs_rel", float(sum(values) / len(values)), prog_bar=True,
                      batch_size=len(values), sync_dist=True)
