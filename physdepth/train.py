@@ -77,8 +77,10 @@ class PhysDepthModule(L.LightningModule):
         from .study import attenuate
         with torch.no_grad():
             depth = batch["depth"]
-            if depth.shape[-2:] != image.shape[-2:]:
-                depth = torch.nn.functional.interpolate(depth, size=image.shape[-2:], mode="nearest")
+            if isinstance(depth, (list, tuple)):  # native GT sizes that differ (collate_samples)
+                depth = torch.cat([_resize_nearest(d[None], image.shape[-2:]) for d in depth])
+            else:
+                depth = _resize_nearest(depth, image.shape[-2:])
             has_gt = batch["has_depth"].view(-1, 1, 1, 1)
             if not bool(has_gt.all()):
                 own = self.model(image).depth.detach()
@@ -219,10 +221,11 @@ class PhysDepthModule(L.LightningModule):
         total = t.max_steps * d.batch_size * world
         sampler = ResumableSampler(len(dataset), total, seed=t.seed, rank=self.trainer.global_rank,
                                    world=world, start=self.resume_step * d.batch_size * world)
+        from .data.triplets import collate_samples  # KITTI's train GT differs in size by date
         return torch.utils.data.DataLoader(
             dataset, batch_size=d.batch_size, sampler=sampler, num_workers=d.num_workers,
             drop_last=True, persistent_workers=False, pin_memory=torch.cuda.is_available(),
-            generator=_loader_generator(t.seed, 0))
+            collate_fn=collate_samples, generator=_loader_generator(t.seed, 0))
 
     def val_dataloader(self):
         d = self.cfg.data
@@ -235,6 +238,13 @@ class PhysDepthModule(L.LightningModule):
         return torch.utils.data.DataLoader(dataset, batch_size=d.batch_size, num_workers=0,
                                            collate_fn=collate_samples,
                                            generator=_loader_generator(self.cfg.train.seed, 1))
+
+
+def _resize_nearest(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Ground truth (B, 1, Hg, Wg) at `size` (nearest: no blending of valid and empty pixels)."""
+    if tuple(depth.shape[-2:]) == tuple(size):
+        return depth
+    return torch.nn.functional.interpolate(depth, size=tuple(size), mode="nearest")
 
 
 def _loader_generator(seed: int, stream: int) -> torch.Generator:

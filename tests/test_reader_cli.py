@@ -12,8 +12,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fixtures_datasets import (KITTI_MIXED_SIZES, KITTI_TEST, gt_pattern, make_kitti,
-                               make_kitti_mixed_sizes, make_nuscenes, make_robotcar)
+from fixtures_datasets import (KITTI_DATE, KITTI_DRIVE, KITTI_MIXED_SIZES, KITTI_TEST, _save_depth_png,
+                               gt_pattern, make_kitti, make_kitti_mixed_sizes, make_nuscenes,
+                               make_robotcar)
 from numpy_reference import reference_metrics
 from physdepth.cli import main
 
@@ -131,3 +132,30 @@ def test_library_evaluate_and_study_batch_mixed_sizes(tmp_path):
     study = attenuation_study({"const": constant}, data, betas=[0.0, 0.02], protocol=Protocol(crop="garg"),
                               progress=False)
     assert len(study.models["const"].images) == 3
+
+
+def test_training_batches_kitti_ground_truth_of_mixed_sizes(tmp_path, monkeypatch):
+    """KITTI's train ground truth differs in size from date to date: a training batch holding
+    two sizes trains, with the maps kept as a list (collate_samples), also with Model B, whose
+    attenuation reads the ground truth."""
+    import physdepth.train as train_mod
+    from physdepth.data.kitti import KittiDataset
+    root = make_kitti(tmp_path / "k")
+    gt_dir = root / KITTI_DATE / KITTI_DRIVE / "proj_depth" / "groundtruth" / "image_02"
+    _save_depth_png(gt_dir / f"{2:010d}.png", gt_pattern(20, 64, 2))   # frame 2: half size
+    data = KittiDataset(root, "train", 32, 64, with_sources=True)
+    assert len({tuple(data[i]["depth"].shape) for i in range(len(data))}) == 2
+    seen = []
+    real = train_mod.PhysDepthModule._network_input
+
+    def spy(self, batch):
+        seen.append(batch["depth"])
+        return real(self, batch)
+
+    monkeypatch.setattr(train_mod.PhysDepthModule, "_network_input", spy)
+    assert main(["train", "--data", f"kitti:{root}", "--max-steps", "1", "--height", "32", "--width", "64",
+                 "--batch-size", str(len(data)), "--out", str(tmp_path / "run"), "--no-eval",
+                 "--no-progress", "--threads", "1", "data.num_workers=0", "data.augment_attenuation=true",
+                 "train.checkpoint_every=1000", "data.val_samples=1"]) == 0
+    assert len(seen) == 1 and isinstance(seen[0], list) and len(seen[0]) == len(data)
+    assert {tuple(d.shape) for d in seen[0]} == {tuple(data[i]["depth"].shape) for i in range(len(data))}
