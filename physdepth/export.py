@@ -3,7 +3,9 @@
 The exported graph takes images (B,3,H,W) float32 in [0,1] and returns depth (B,1,H,W) in
 metres, nothing else. The physdepth config, the input size and the metric flag are stored in the
 model's ``metadata_props`` so that `physdepth.load("model.onnx")` gives a Predictor-like object
-usable by `predict`, `evaluate` and `study`.
+usable by `predict`, `evaluate` and `study`. ``export_onnx(..., quantize="int8")`` writes an int8
+file instead (physdepth.quantize); ``physdepth.load(path, runtime="openvino")`` runs either file
+with OpenVINO (physdepth.openvino_runtime).
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from torch import nn
 from .config import Config, ConfigError, config_from_dict
 from .errors import UserError
 from .predictor_base import PredictorBase, run_at_size
+from .quantize import META_QUANT, QUANT_MODES, QuantizeReport, quantize_onnx
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +60,8 @@ class DepthOnly(nn.Module):
 
 @dataclass
 class ExportReport:
-    """What an export did and how closely ONNX Runtime matches PyTorch."""
+    """What an export did and how closely ONNX Runtime matches PyTorch (and, for an int8
+    export, how far the quantized file lies from PyTorch: ``quantization``)."""
 
     path: Path
     height: int
@@ -70,15 +74,20 @@ class ExportReport:
     seconds: float = 0.0
     size_bytes: int = 0
     note: str = ""
+    quantization: QuantizeReport | None = None
+    fp32_size_bytes: int = 0
 
     def __str__(self) -> str:
-        lines = [f"exported {self.path} ({self.size_bytes / 1e6:.1f} MB, opset {self.opset}, "
-                 f"{self.seconds:.1f} s)",
+        what = (f"exported {self.path} ({self.size_bytes / 1e6:.1f} MB" if self.quantization is None
+                else f"exported the fp32 graph ({self.fp32_size_bytes / 1e6:.1f} MB")
+        lines = [f"{what}, opset {self.opset}, {self.seconds:.1f} s)",
                  f"input size {self.height}x{self.width}; H/W/batch "
                  + ("dynamic" if self.dynamic else "static (fixed size and batch 1)"),
                  *(f"  parity {c}" for c in self.checks),
                  f"max abs depth error {self.max_abs_error:.3g} m, max relative error "
                  f"{self.max_rel_error:.3g} (limit {MAX_REL_ERROR:g})"]
+        if self.quantization is not None:
+            lines.append(str(self.quantization))
         if self.note:
             lines.append(f"note: {self.note}")
         return "\n".join(lines)
@@ -182,7 +191,8 @@ def _check(wrapper: nn.Module, session_path: Path, height: int, width: int,
 
 def export_onnx(checkpoint_or_model, out_path: str | Path, height: int | None = None,
                 width: int | None = None, dynamic: bool = True, opset: int = 18,
-                cfg: Config | None = None, optimize: bool = True) -> ExportReport:
+                cfg: Config | None = None, optimize: bool = True, quantize: str | None = None,
+                calibration_frames: int = 8) -> ExportReport:
     """Export a PhysDepth model (checkpoint path, run dir, or nn.Module) to one ONNX file.
 
     Args:
@@ -194,9 +204,13 @@ def export_onnx(checkpoint_or_model, out_path: str | Path, height: int | None = 
         opset: ONNX opset version.
         cfg: the run config of an in-memory model (stored in the file's metadata).
         optimize: run the ONNX graph optimiser of the exporter.
+        quantize: ``"int8"`` writes the int8 file (physdepth.quantize.quantize_onnx) of the
+            checked fp32 graph instead, its depth checked against the PyTorch model.
+        calibration_frames: synthetic frames that calibrate the int8 ranges.
 
     Raises:
-        UserError: unreadable checkpoint, bad size, or parity worse than 1e-3 relative.
+        UserError: unreadable checkpoint, bad size, parity worse than 1e-3 relative, or an int8
+            median relative depth error above 2 %.
     """
     start = time.perf_counter()
     model, cfg, name = _resolve_model(checkpoint_or_model, cfg)
@@ -207,6 +221,8 @@ def export_onnx(checkpoint_or_model, out_path: str | Path, height: int | None = 
     out_path = Path(out_path)
     if out_path.suffix != ".onnx":
         raise UserError(f"{out_path}: the output file must end in .onnx")
+    if quantize is not None and quantize not in QUANT_MODES:
+        raise UserError(f"quantize {quantize!r}: expected one of {', '.join(QUANT_MODES)}")
     out_path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = DepthOnly(model.cpu().float().eval()).eval()
     tmp = out_path.with_name(f".{out_path.stem}.tmp{os.getpid()}.onnx")
@@ -227,11 +243,18 @@ def export_onnx(checkpoint_or_model, out_path: str | Path, height: int | None = 
         if not max_rel <= MAX_REL_ERROR:
             raise UserError(f"{out_path}: not written: ONNX Runtime depth differs from PyTorch by "
                             f"{max_rel:.3g} relative (limit {MAX_REL_ERROR:g}; {max_abs:.3g} m abs)")
-        os.replace(tmp, out_path)
+        fp32_size = tmp.stat().st_size
+        quantized = None
+        if quantize is not None:   # the int8 file's depth is checked against PyTorch itself
+            quantized = quantize_onnx(tmp, out_path, wrapper, "the fp32 PyTorch model", quantize,
+                                      calibration_frames)
+        else:
+            os.replace(tmp, out_path)
     finally:
         tmp.unlink(missing_ok=True)
     return ExportReport(out_path, height, width, dynamic, opset, max_abs, max_rel, checks,
-                        time.perf_counter() - start, out_path.stat().st_size, note)
+                        time.perf_counter() - start, out_path.stat().st_size, note, quantized,
+                        fp32_size)
 
 
 class _SessionRunner:
@@ -243,6 +266,9 @@ class _SessionRunner:
                  providers: list[str] | None = None):
         import onnxruntime as ort
         options = ort.SessionOptions()
+        # ORT_ENABLE_ALL is ONNX Runtime's default; set here so the fusions that an int8 (QDQ)
+        # graph needs to run as QLinearConv cannot be lost to a changed default.
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if threads:
             options.intra_op_num_threads = int(threads)
             options.inter_op_num_threads = 1
@@ -270,6 +296,39 @@ class _SessionRunner:
         return torch.from_numpy(np.concatenate(outs)[:n])
 
 
+@dataclass
+class ExportMetadata:
+    """What `physdepth export` stores in a file's metadata_props, parsed."""
+
+    cfg: Config
+    input_size: tuple[int, int]
+    metric: bool
+    dynamic: bool
+    name: str
+    quantization: dict | None     # the int8 file's record (mode, measured error), None for fp32
+
+    @property
+    def precision(self) -> str:
+        return str(self.quantization.get("mode", "int8")) if self.quantization else "fp32"
+
+
+def read_metadata(path: Path, meta: dict[str, str]) -> ExportMetadata:
+    """Parse a file's PhysDepth metadata; UserError (naming ``path``) when absent or broken."""
+    if META_CONFIG not in meta or META_SIZE not in meta:
+        raise UserError(f"{path}: not a PhysDepth ONNX export (no {META_CONFIG} / {META_SIZE} "
+                        "in its metadata; export with `physdepth export`)")
+    try:
+        cfg = config_from_dict(json.loads(meta[META_CONFIG]), where=f"{path} (config)")
+        h, w = json.loads(meta[META_SIZE])
+        quant = json.loads(meta[META_QUANT]) if META_QUANT in meta else None
+        return ExportMetadata(cfg, (int(h), int(w)), bool(json.loads(meta.get(META_METRIC, "false"))),
+                              bool(json.loads(meta.get(META_DYNAMIC, "false"))),
+                              meta.get(META_NAME) or path.stem,
+                              quant if isinstance(quant, dict) or quant is None else {"mode": "int8"})
+    except (ConfigError, ValueError, TypeError) as exc:
+        raise UserError(f"{path}: unreadable PhysDepth metadata ({exc})") from None
+
+
 class OnnxPredictor(PredictorBase):
     """An exported PhysDepth model run with ONNX Runtime, with the Predictor interface.
 
@@ -294,21 +353,12 @@ class OnnxPredictor(PredictorBase):
         elif providers is None:
             providers = ["CPUExecutionProvider"]
         self.runner = _SessionRunner(path, threads or torch.get_num_threads(), providers)
-        meta = self.runner.session.get_modelmeta().custom_metadata_map
-        if META_CONFIG not in meta or META_SIZE not in meta:
-            raise UserError(f"{path}: not a PhysDepth ONNX export (no {META_CONFIG} / {META_SIZE} "
-                            "in its metadata; export with `physdepth export`)")
-        try:
-            self.cfg = config_from_dict(json.loads(meta[META_CONFIG]), where=f"{path} (config)")
-            h, w = json.loads(meta[META_SIZE])
-            self.metric = bool(json.loads(meta.get(META_METRIC, "false")))
-            self.dynamic = bool(json.loads(meta.get(META_DYNAMIC, "false")))
-        except (ConfigError, ValueError, TypeError) as exc:
-            raise UserError(f"{path}: unreadable PhysDepth metadata ({exc})") from None
-        self.input_size = (int(h), int(w))
-        self.name = meta.get(META_NAME) or path.stem
+        meta = read_metadata(path, self.runner.session.get_modelmeta().custom_metadata_map)
+        self.cfg, self.input_size, self.metric = meta.cfg, meta.input_size, meta.metric
+        self.dynamic, self.name, self.quantization = meta.dynamic, meta.name, meta.quantization
         self.device = "cuda" if "CUDAExecutionProvider" in providers else "cpu"
-        self.precision = "fp32"
+        self.precision = meta.precision     # "int8" for a quantized file
+        self.runtime = "onnxruntime"
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         return run_at_size(self.runner, images.to("cpu", torch.float32), self.input_size).float()

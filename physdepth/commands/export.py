@@ -1,13 +1,17 @@
-"""`physdepth export`: a trained model to one ONNX file, checked against PyTorch."""
+"""`physdepth export`: a trained model to one ONNX file (fp32, or int8 with --quantize), checked
+against PyTorch; the file runs with ONNX Runtime or OpenVINO (`predict --runtime`)."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from ..errors import UserError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, help="run directory, .safetensors or .ckpt")
+    p.add_argument("--checkpoint", required=True,
+                   help="run directory, .safetensors or .ckpt; with --quantize also an fp32 .onnx "
+                        "export (quantized without re-exporting, checked against that file)")
     p.add_argument("--out", required=True, help="the .onnx file to write")
     p.add_argument("--height", type=int, help="input height (default: the training size)")
     p.add_argument("--width", type=int, help="input width (default: the training size)")
@@ -17,6 +21,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-optimize", action="store_true",
                    help="skip the exporter's graph optimiser (export ~2x faster, "
                         "ONNX Runtime ~20%% slower)")
+    p.add_argument("--quantize", choices=["int8"],
+                   help="write an int8 file: ONNX Runtime static QDQ quantization (per-channel "
+                        "weights, encoders int8, decoder fp32) calibrated on synthetic day / night "
+                        "/ fog / rain frames at the export size; refused when its median relative "
+                        "depth error against fp32 exceeds 2 %%. Loads like any export; on CPUs "
+                        "without VNNI / AMX it is little faster than fp32 (bench/bench_runtime.py)")
+    p.add_argument("--calibration-frames", type=int, default=8,
+                   help="synthetic frames that calibrate --quantize int8 (default 8)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -29,9 +41,31 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--{flag} {value}: must be a positive number of pixels")
     if args.opset < 18:
         raise UserError(f"--opset {args.opset}: the exporter needs opset 18 or later")
-    report = export_onnx(args.checkpoint, args.out, args.height, args.width,
-                         dynamic=not args.static, opset=args.opset,
-                         optimize=not args.no_optimize)
+    if args.calibration_frames < 1:
+        raise UserError(f"--calibration-frames {args.calibration_frames}: must be at least 1")
+    source = Path(args.checkpoint)
+    if source.suffix == ".onnx":
+        if args.quantize is None:
+            raise UserError(f"--checkpoint {source}: already an ONNX file; add --quantize int8 to "
+                            "quantize it, or give the run directory to export again")
+        if not source.is_file():
+            raise UserError(f"--checkpoint {source}: ONNX model not found")
+        if source.resolve() == Path(args.out).resolve():
+            raise UserError(f"--out {args.out}: would overwrite the fp32 file it quantizes")
+        ignored = [f"--{f}" for f in ("height", "width") if getattr(args, f) is not None]
+        ignored += ["--static"] * args.static + ["--no-optimize"] * args.no_optimize
+        if ignored:
+            raise UserError(f"{' '.join(ignored)}: an existing .onnx keeps its own size and graph "
+                            "(export again from the checkpoint to change them)")
+        from ..quantize import quantize_onnx
+        report = quantize_onnx(source, args.out, mode=args.quantize,
+                               calibration_frames=args.calibration_frames)
+    else:
+        report = export_onnx(args.checkpoint, args.out, args.height, args.width,
+                             dynamic=not args.static, opset=args.opset,
+                             optimize=not args.no_optimize, quantize=args.quantize,
+                             calibration_frames=args.calibration_frames)
     print(report)
-    print(f"use it like a checkpoint: physdepth predict --checkpoint {report.path} IMAGE --out DIR")
+    print(f"use it like a checkpoint: physdepth predict --checkpoint {report.path} IMAGE --out DIR"
+          " [--runtime openvino]")
     return 0
