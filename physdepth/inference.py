@@ -7,7 +7,8 @@ is what evaluation and the attenuation study take.
 
 ``device``: ``cpu``, ``cuda`` (``cuda:N``) or ``auto`` (CUDA when available). ``precision``:
 ``fp32``, ``bf16`` or ``fp16``, run under ``torch.autocast`` (on the CPU too; fp16 on the CPU
-works but is slow). Outputs are always float32.
+works but is slow). Outputs are always float32. An exported .onnx file (fp32 or int8) loads the
+same way, run with ONNX Runtime or, with ``runtime="openvino"``, OpenVINO.
 """
 from __future__ import annotations
 
@@ -20,10 +21,11 @@ from .errors import UserError
 from .predictor_base import PredictorBase, _as_batch, resize_back, resize_to, run_at_size
 
 __all__ = ["Predictor", "PhysicsPredictor", "PredictorBase", "load", "resolve_device",
-           "check_precision", "run_at_size", "PRECISIONS", "DEVICES"]
+           "check_precision", "check_runtime", "run_at_size", "PRECISIONS", "DEVICES", "RUNTIMES"]
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 DEVICES = ("auto", "cpu", "cuda")
+RUNTIMES = ("auto", "torch", "onnxruntime", "openvino")
 
 
 def resolve_device(device: str | torch.device | None) -> str:
@@ -70,6 +72,7 @@ class Predictor(PredictorBase):
         self.device = resolve_device(device)
         self.precision = check_precision(precision)
         self.model = model.to(self.device).eval()
+        self.runtime = "torch"
         self.cfg = cfg
         self.name = name
         self.input_size = (cfg.data.height, cfg.data.width)
@@ -139,19 +142,47 @@ class PhysicsPredictor(PredictorBase):
         return d_r
 
 
-def load(path: str | Path, device: str = "cpu", precision: str = "fp32") -> PredictorBase:
+def check_runtime(runtime: str | None, path: Path) -> str:
+    """``auto`` / None → ``torch`` for checkpoints, ``onnxruntime`` for .onnx files; an ONNX
+    runtime asked for a checkpoint is refused (export it first)."""
+    onnx_file = path.suffix == ".onnx"
+    name = str(runtime or "auto").strip().lower()
+    if name not in RUNTIMES:
+        raise UserError(f"runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
+    if name == "auto":
+        return "onnxruntime" if onnx_file else "torch"
+    if onnx_file and name == "torch":
+        raise UserError(f"{path}: an ONNX file runs with runtime onnxruntime or openvino, not torch")
+    if not onnx_file and name != "torch":
+        raise UserError(f"{path}: runtime {name} runs exported .onnx files; export the checkpoint "
+                        "first (physdepth export --checkpoint ... --out model.onnx)")
+    return name
+
+
+def load(path: str | Path, device: str = "cpu", precision: str = "fp32",
+         runtime: str | None = None) -> PredictorBase:
     """Load a trained model from a run directory, a `.safetensors` / `.ckpt` file, or an
-    exported `.onnx` file (run with ONNX Runtime).
+    exported `.onnx` file (fp32 or int8, run with ONNX Runtime or OpenVINO).
 
     device: ``cpu`` (default), ``cuda`` / ``cuda:N`` or ``auto``; precision: ``fp32``, ``bf16``
-    or ``fp16`` (autocast). ONNX models run in fp32."""
+    or ``fp16`` (autocast; PyTorch checkpoints only: an ONNX file runs at the precision it was
+    exported with, ``predictor.precision`` says which). runtime: ``auto`` (default: PyTorch for
+    checkpoints, ONNX Runtime for .onnx), ``onnxruntime`` or ``openvino`` (.onnx files, CPU;
+    needs the ``openvino`` extra)."""
     path = Path(path)
+    runtime = check_runtime(runtime, path)
+    if runtime == "openvino" and str(device).strip().lower() == "auto":
+        device = "cpu"    # OpenVINO runs on the CPU here: auto must not pick a visible GPU
     device = resolve_device(device)
     precision = check_precision(precision)
     if path.suffix == ".onnx":
         if precision != "fp32":
-            raise UserError(f"{path}: ONNX models run in fp32 (precision {precision} is for "
-                            "PyTorch checkpoints)")
+            raise UserError(f"{path}: ONNX models run at the precision they were exported with "
+                            f"(precision {precision} is autocast for PyTorch checkpoints; for int8 "
+                            "use physdepth export --quantize int8)")
+        if runtime == "openvino":
+            from .openvino_runtime import OpenVinoPredictor
+            return OpenVinoPredictor(path, device=device)
         from .export import OnnxPredictor
         return OnnxPredictor(path, device=device)
     from .checkpoint import load_model

@@ -36,7 +36,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
                    help="where the network runs (default auto: CUDA when available)")
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
-                   help="autocast precision of the network (default fp32; ONNX models: fp32 only)")
+                   help="autocast precision of the network (default fp32; PyTorch checkpoints "
+                   "only: an .onnx file runs at its exported precision, fp32 or int8)")
+    p.add_argument("--runtime", default="auto", choices=["auto", "onnxruntime", "openvino"],
+                   help=".onnx files: ONNX Runtime (auto, the default) or OpenVINO (CPU; "
+                   "pip install 'physdepth[openvino]'); checkpoints always run in PyTorch")
     p.add_argument("--batch-size", type=int, default=1,
                    help="frames per forward pass (folders and video; frames of one size are batched)")
 
@@ -172,7 +176,8 @@ def run(args: argparse.Namespace) -> int:
     for item in args.inputs:  # refuse before writing anything
         if not Path(item).exists():
             raise UserError(f"{item}: input not found")
-    predictor = load(args.checkpoint, device=args.device, precision=args.precision)
+    predictor = load(args.checkpoint, device=args.device, precision=args.precision,
+                     runtime=args.runtime)
     if args.save_physics and not getattr(predictor, "has_physics", False):
         raise UserError(f"--save-physics: model {predictor.name} has no Physical Prior Module, so no "
                         "d_R map" + (" (ONNX exports carry depth only)" if not hasattr(predictor, "has_physics") else ""))
@@ -186,7 +191,8 @@ def run(args: argparse.Namespace) -> int:
     scale = "metric (velocity-supervised, metres)" if predictor.metric else \
         "relative (up to scale: align with median scaling)"
     print(f"physdepth predict: model {predictor.name}, depth is {scale} "
-          f"({getattr(predictor, 'device', 'cpu')}, {getattr(predictor, 'precision', 'fp32')})")
+          f"({getattr(predictor, 'device', 'cpu')}, {getattr(predictor, 'precision', 'fp32')}, "
+          f"{getattr(predictor, 'runtime', 'torch')})")
     writer = _Writer(args, predictor, out)
     skipped: list[str] = []
     mp4s: list[tuple[Path, int]] = []
