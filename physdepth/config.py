@@ -139,6 +139,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # where a ViT-tiny did not: the default is a ResNet-18 pyramid. vit-tiny keeps the ViT path.
     "tiny": dict(encoder="resnet18", neck_dim=192, ppm_encoder="convnext_atto",
                  decoder_channels=[16, 24, 48, 64, 96]),
+    # Issue 16's lean candidate: 0.44x a Monodepth2 ResNet-18 at 192x640 B=1 on one CPU thread,
+    # PPM share 20 % (bench/results/candidates.json); its accuracy is judged in the speed table.
+    "lite": dict(encoder="mobilenetv4_conv_small", neck_dim=192, ppm_encoder="convnext_atto",
+                 decoder_channels=[16, 24, 48, 64, 96], decoder_block="dw", ppm_resolution="half"),
     "vit-tiny": dict(encoder="vit_tiny_patch16_224", neck_dim=192, ppm_encoder="convnext_atto",
                      decoder_channels=[16, 24, 48, 64, 96]),
     "vitb32": dict(encoder="vit_base_patch32_224", neck_dim=1024, ppm_encoder="convnext_tiny",
@@ -150,6 +154,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "midas": dict(encoder="vit_base_patch16_384", neck_dim=1024, ppm_encoder="convnext_tiny",
                   decoder_channels=[32, 64, 128, 256, 512]),
 }
+# Every preset names every lean option, so switching presets never keeps another's choice.
+for _preset in PRESETS.values():
+    _preset.setdefault("decoder_block", "conv")
+    _preset.setdefault("ppm_resolution", "full")
 
 
 def _coerce(value: Any, typ: Any, where: str) -> Any:

@@ -93,7 +93,7 @@ def test_black_and_saturated_images_give_finite_outputs(tiny: PhysDepth) -> None
     assert (out.d_r > 0).all()
 
 
-@pytest.mark.parametrize("preset", [p for p in PRESETS if p not in ("tiny", "vit-tiny")])
+@pytest.mark.parametrize("preset", [p for p in PRESETS if p not in ("tiny", "lite", "vit-tiny")])
 def test_paper_presets_build_and_run(preset: str) -> None:
     torch.manual_seed(0)
     model = create_model(preset).eval()
@@ -423,3 +423,18 @@ def test_folding_a_reparameterisable_encoder_keeps_the_depth() -> None:
     torch.testing.assert_close(after, before, rtol=1e-4, atol=0)
     resnet = create_model("tiny", use_ppm=False).eval()
     assert fold_reparameterizable(resnet) is resnet
+
+
+def test_lite_preset_is_the_lean_combination_and_presets_do_not_leak() -> None:
+    """`lite` = MobileNetV4-small base + depthwise decoder + half-size PPM; applying another
+    preset afterwards restores that preset's own decoder and PPM resolution."""
+    from physdepth.config import Config, apply_preset
+    torch.manual_seed(0)
+    model = create_model("lite").eval()
+    assert model.cfg.decoder_block == "dw" and model.ppm.resolution == "half"
+    with torch.no_grad():
+        out = model(_images(1, 40, 70))
+    _check_depth_output(out, 1, 40, 70)
+    assert out.d_r.shape == (1, 1, 40, 70)
+    cfg = apply_preset(apply_preset(Config(), "lite"), "tiny")
+    assert (cfg.model.encoder, cfg.model.decoder_block, cfg.model.ppm_resolution) == ("resnet18", "conv", "full")
