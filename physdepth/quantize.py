@@ -4,8 +4,8 @@ the built-in synthetic world, with a depth-error check against the fp32 model.
     physdepth export --checkpoint runs/x --out model-int8.onnx --quantize int8
     physdepth export --checkpoint model.onnx --out model-int8.onnx --quantize int8
 
-What is quantized and why (measured on the day-pretrained tiny at 192x640, held-out synthetic
-frames; BENCHMARKS.md / bench/bench_runtime.py):
+What is quantized and why (measured on the day-pretrained tiny at 192x640, 4 held-out synthetic
+frames, an AVX-512 Xeon without VNNI; bench/bench_runtime.py measures a model's int8 rows):
 
 * Weights int8 per output channel, activations uint8 per tensor (MinMax over the calibration
   frames), QDQ format so ONNX Runtime fuses QLinearConv and OpenVINO reads the same file.
@@ -15,11 +15,11 @@ frames; BENCHMARKS.md / bench/bench_runtime.py):
   stays fp32: an 8-bit sigmoid has steps of 1/255, which near zero disparity (far depth) is tens
   of per cent of the depth.
 * The bottleneck (neck, attention) and the upsampling decoder stay fp32 too: quantizing them
-  doubled the median error (1.7 % -> 0.8 % without) for a few per cent of the time. Nodes are
-  found by the module scopes the PyTorch exporter records; a graph without them keeps only the
-  tail in fp32, and the measured error decides as always.
+  doubled the median error (0.8 % kept fp32, 1.7 % quantized) for ~10 % less time (one
+  noisy measurement). Nodes are found by the module scopes the PyTorch exporter records; a
+  graph without them keeps only the tail in fp32, and the measured error decides as always.
 
-Dynamic quantization is not offered: on this CPU its ConvInteger kernels ran the tiny model ~10x
+Dynamic quantization is not offered: on that CPU its ConvInteger kernels ran the tiny model ~10x
 slower than fp32 (median error 0.9 %), so it is no runtime improvement.
 """
 from __future__ import annotations

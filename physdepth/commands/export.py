@@ -25,8 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write an int8 file: ONNX Runtime static QDQ quantization (per-channel "
                         "weights, encoders int8, decoder fp32) calibrated on synthetic day / night "
                         "/ fog / rain frames at the export size; refused when its median relative "
-                        "depth error against fp32 exceeds 2 %%. Loads like any export; on CPUs "
-                        "without VNNI / AMX it is little faster than fp32 (bench/bench_runtime.py)")
+                        "depth error against fp32 exceeds 2 %%. Loads like any export. The gain over "
+                        "fp32 depends on the CPU's int8 instructions (VNNI / AMX); measure it with "
+                        "bench/bench_runtime.py")
     p.add_argument("--calibration-frames", type=int, default=8,
                    help="synthetic frames that calibrate --quantize int8 (default 8)")
 
