@@ -12,7 +12,8 @@ onnxruntime / openvino), all at one intra-op thread by default (torch, ONNX Runt
 OpenVINO alike), timed in interleaved rounds (bench/common.py). Weights: the committed
 day-pretrained start (bench/results/pretrain) when it fits the preset, else random; parity on
 random weights says little (their depth is nearly constant: see `reference_spread`).
-Writes bench/results/runtime.json (--quick: runtime_quick.json) and prints a markdown table.
+Writes bench/results/runtime.json (another --preset P: runtime_P.json; --quick:
+runtime_quick.json) and prints a markdown table.
 """
 from __future__ import annotations
 
@@ -175,7 +176,7 @@ def main() -> None:
               "u8 x s8 -> int16 path (and the export quantizes weights to 7 bits for it)")
     notes.update(reference_spread=spread, wall_s=time.perf_counter() - start)
     print("notes:", {k: v for k, v in notes.items() if k != "cpu_flags"})
-    name = "runtime_quick" if args.quick else "runtime"
+    name = "runtime_quick" if args.quick else ("runtime" if args.preset == "tiny" else f"runtime_{args.preset}")
     payload = {"preset": args.preset, "overrides": args.config_override, "height": args.height,
                "width": args.width, "batch": 1, "threads": threads, "rounds": args.rounds,
                "rows": rows, "notes": notes}
