@@ -25,7 +25,9 @@ slower than fp32 (median error 0.9 %), so it is no runtime improvement.
 from __future__ import annotations
 
 import ast
+import contextlib
 import json
+import logging
 import os
 import time
 from collections.abc import Callable
@@ -181,6 +183,19 @@ def _run_batched(fn: Callable[[torch.Tensor], torch.Tensor], frames: np.ndarray)
                                for i in range(len(frames))])
 
 
+@contextlib.contextmanager
+def _quiet_root_logger():
+    """ONNX Runtime's quantizer logs one root-logger warning per norm weight it skips (dozens a
+    model) and a pre-processing hint: noise to a user whose result is checked below anyway."""
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        root.setLevel(level)
+
+
 def quantize_onnx(fp32_path: str | Path, out_path: str | Path,
                   reference: Callable[[torch.Tensor], torch.Tensor] | None = None,
                   reference_name: str = "", mode: str = "int8",
@@ -240,11 +255,12 @@ def quantize_onnx(fp32_path: str | Path, out_path: str | Path,
     # Not the name export_onnx gives its fp32 temp file, which may be this function's input.
     tmp = out_path.with_name(f".{out_path.stem}.int8tmp{os.getpid()}.onnx")
     try:
-        quantize_static(model, str(tmp), _Calibration(calib, INPUT_NAME),
-                        quant_format=QuantFormat.QDQ, per_channel=True, reduce_range=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=keep,
-                        extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
+        with _quiet_root_logger():
+            quantize_static(model, str(tmp), _Calibration(calib, INPUT_NAME),
+                            quant_format=QuantFormat.QDQ, per_channel=True, reduce_range=True,
+                            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=keep,
+                            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
         error = DepthError.measure(_run_batched(reference, check),
                                    _run_batched(_SessionRunner(tmp, torch.get_num_threads()), check))
         if not error.median <= INT8_MAX_MEDIAN_REL:
