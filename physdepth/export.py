@@ -120,7 +120,13 @@ def _metadata(cfg: Config, height: int, width: int, name: str, dynamic: bool) ->
 
 
 def _resolve_model(checkpoint_or_model, cfg: Config | None) -> tuple[nn.Module, Config, str]:
-    """A (model, run config, name) from a checkpoint path or an in-memory model."""
+    """A (model, run config, name) from a checkpoint path or an in-memory model; re-parameterisable
+    encoders come folded (an in-memory model is copied first, so the caller's stays trainable)."""
+    import copy
+
+    from .models.reparam import fold_reparameterizable, has_reparameterizable
+    if isinstance(checkpoint_or_model, nn.Module) and has_reparameterizable(checkpoint_or_model):
+        checkpoint_or_model = fold_reparameterizable(copy.deepcopy(checkpoint_or_model))
     if isinstance(checkpoint_or_model, nn.Module):
         model = checkpoint_or_model
         if cfg is None:   # an in-memory PhysDepth: its ModelConfig, the default rest
@@ -131,6 +137,7 @@ def _resolve_model(checkpoint_or_model, cfg: Config | None) -> tuple[nn.Module, 
     from .checkpoint import load_model
     path = Path(checkpoint_or_model)
     model, loaded = load_model(path)
+    model = fold_reparameterizable(model)
     name = path.name if path.is_dir() else path.stem
     if path.name in ("model.safetensors", "last.ckpt"):
         name = path.parent.name if path.name == "model.safetensors" else path.parent.parent.name

@@ -186,7 +186,9 @@ def load(path: str | Path, device: str = "cpu", precision: str = "fp32",
         from .export import OnnxPredictor
         return OnnxPredictor(path, device=device)
     from .checkpoint import load_model
+    from .models.reparam import fold_reparameterizable
     model, cfg = load_model(path)
+    model = fold_reparameterizable(model)      # RepViT / FastViT / MobileOne: one conv per block
     name = path.parent.name if path.name in ("model.safetensors", "last.ckpt") else path.stem
     if path.is_dir():
         name = path.name

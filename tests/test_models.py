@@ -403,9 +403,13 @@ def test_half_resolution_ppm_gives_the_same_strides_for_a_fifth_of_the_work() ->
         PhysicalPriorModule(resolution="quarter")
 
 
-def test_folding_a_reparameterisable_encoder_keeps_the_depth() -> None:
+def test_folding_a_reparameterisable_encoder_keeps_the_depth(tmp_path) -> None:
     """A RepViT encoder folded for inference (fold_reparameterizable) computes the same depth
-    with fewer parameters; a ResNet is left untouched."""
+    with fewer parameters, `physdepth.load` of its saved weights runs the folded graph, and a
+    ResNet is left untouched."""
+    import physdepth
+    from physdepth.checkpoint import save_weights
+    from physdepth.config import Config
     from physdepth.models.reparam import fold_reparameterizable
     torch.manual_seed(0)
     model = create_model("tiny", encoder="repvit_m0_9", use_ppm=False).eval()
@@ -417,10 +421,17 @@ def test_folding_a_reparameterisable_encoder_keeps_the_depth() -> None:
     with torch.no_grad():
         before = model(x).depth
         n_before = sum(p.numel() for p in model.parameters())
+        cfg = Config()
+        cfg.model = model.cfg
+        save_weights(model, cfg, tmp_path / "model.safetensors")
+        loaded = physdepth.load(tmp_path / "model.safetensors")
         folded = fold_reparameterizable(model)
         after = folded(x).depth
     assert sum(p.numel() for p in folded.parameters()) < n_before
     torch.testing.assert_close(after, before, rtol=1e-4, atol=0)
+    assert sum(p.numel() for p in loaded.model.parameters()) == sum(p.numel() for p in folded.parameters())
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.model(x).depth, before, rtol=1e-4, atol=0)
     resnet = create_model("tiny", use_ppm=False).eval()
     assert fold_reparameterizable(resnet) is resnet
 
