@@ -116,18 +116,24 @@ def test_without_ppm_is_the_base_model() -> None:
     assert out.red is None
 
 
-def test_ppm_features_enter_the_decoder_at_zero_weight_and_then_learn() -> None:
-    """At initialisation the fused PPM features do not move the depth (the model starts as its
-    base), yet the zeroed weights take a gradient, so the fusion is learnt."""
+def _depth_with_noisy_ppm_features(model: PhysDepth, x: torch.Tensor):
+    """The model's output with strong noise added to every PPM feature map, and the clean depth."""
     import dataclasses
-    torch.manual_seed(0)
-    model = create_model("tiny").train()
-    x = _images(2, 64, 96)
     ref = model(x).depth
     handle = model.ppm.register_forward_hook(lambda mod, inp, out: dataclasses.replace(
         out, features=[f + 5.0 * torch.randn_like(f) for f in out.features]))
-    perturbed = model(x)
-    handle.remove()
+    try:
+        return model(x), ref
+    finally:
+        handle.remove()
+
+
+def test_ppm_features_enter_the_decoder_at_zero_weight_and_then_learn() -> None:
+    """At initialisation the fused PPM features do not move the depth (the model starts as its
+    base), yet the zeroed weights take a gradient, so the fusion is learnt."""
+    torch.manual_seed(0)
+    model = create_model("tiny").train()
+    perturbed, ref = _depth_with_noisy_ppm_features(model, _images(2, 64, 96))
     torch.testing.assert_close(perturbed.depth, ref, rtol=0, atol=0)
     perturbed.depth.mean().backward()
     fused = model.decoder.merge_convs[1][0].weight              # the merge at stride 8
@@ -357,15 +363,10 @@ def test_depthwise_decoder_keeps_the_zero_start_and_cuts_the_work() -> None:
     """decoder_block=dw: the fused PPM channels still start at zero weight (the untrained model
     is its base) and still learn, every parameter gets a gradient, and the decoder does under a
     quarter of the 3x3 decoder's FLOPs."""
-    import dataclasses
     torch.manual_seed(0)
     model = create_model("tiny", decoder_block="dw").train()
     x = _images(2, 64, 96)
-    ref = model(x).depth
-    handle = model.ppm.register_forward_hook(lambda mod, inp, out: dataclasses.replace(
-        out, features=[f + 5.0 * torch.randn_like(f) for f in out.features]))
-    perturbed = model(x)
-    handle.remove()
+    perturbed, ref = _depth_with_noisy_ppm_features(model, x)
     torch.testing.assert_close(perturbed.depth, ref, rtol=0, atol=0)
     out = model(x)
     (sum(d.mean() for d in out.disparities) + out.d_r.mean() / 80 + out.f_r.mean()).backward()
