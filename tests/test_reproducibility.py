@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import platform
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -19,7 +22,6 @@ import yaml
 from safetensors.torch import load_file
 
 from physdepth.cli import main
-from physdepth.config import Config, apply_overrides
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -30,21 +32,28 @@ TINY = ["train.max_steps=3", "data.height=32", "data.width=64", "data.batch_size
         "train.predictions_to_write=0"]
 
 
+def _train(out: Path, *args: str) -> Path:
+    """`physdepth train` in a fresh process, as a user runs it: a run's numbers must not depend
+    on what an earlier test left in this process (torch's thread pools, global flags). Returns
+    the run folder's model.safetensors."""
+    shutil.rmtree(out, ignore_errors=True)
+    proc = subprocess.run([sys.executable, "-m", "physdepth", "train", "--out", str(out),
+                           "--no-progress", *args, *TINY], capture_output=True, text=True,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return out / "model.safetensors"
+
+
 @pytest.fixture(scope="module")
 def run_a(tmp_path_factory) -> Path:
     """Seed 0 through `physdepth train`, with the test evaluation that writes metrics.json."""
     out = tmp_path_factory.mktemp("repro") / "a"
-    assert main(["train", "--out", str(out), "--no-progress", "--seed", "0", *TINY,
-                 "data.num_workers=0", "train.val_every=3"]) == 0
+    _train(out, "--seed", "0", "data.num_workers=0", "train.val_every=3")
     return out
 
 
 def _fit(out: Path, *overrides: str) -> Path:
-    from physdepth.train import fit
-    cfg = Config()
-    apply_overrides(cfg, [*TINY, *overrides])
-    shutil.rmtree(out, ignore_errors=True)
-    return fit(cfg, out, progress=False)
+    return _train(out, "--no-eval", *overrides)
 
 
 def _losses(run: Path) -> list[tuple[int, str]]:
