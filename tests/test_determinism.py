@@ -23,7 +23,8 @@ from safetensors.torch import load_file
 
 from physdepth.cli import main
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+# No one_thread fixture: the trainings run in their own processes on one thread, and changing
+# this process's thread pool after earlier tests forked DataLoader workers crashed the suite.
 
 STEPS = 3
 TINY = ["train.max_steps=3", "data.height=32", "data.width=64", "data.batch_size=1",
