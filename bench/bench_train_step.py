@@ -1,6 +1,6 @@
 """Training step time: PhysDepth tiny vs base-only vs the ResNet-18 host, and the data-loading share.
 
-    python bench/bench_train_step.py [--threads 1] [--repeats 3] [--loader-steps 6]
+    python bench/bench_train_step.py [--threads 1] [--repeats 3] [--loader-steps 30]
                                      [--candidates NAME ...] [--default NAME]
 
 One step = depth forward + pose forward (two source frames) + full compute_losses + backward +
@@ -80,14 +80,14 @@ def loader_share(step: Step, steps: int) -> dict[str, float]:
         step(batch)
         steps_s.append(time.perf_counter() - start)
     return {"wait_median_s": statistics.median(waits), "wait_mean_s": statistics.fmean(waits),
-            "step_median_s": statistics.median(steps_s)}
+            "wait_max_s": max(waits), "step_median_s": statistics.median(steps_s)}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--loader-steps", type=int, default=6)
+    parser.add_argument("--loader-steps", type=int, default=30)
     parser.add_argument("--candidates", nargs="*", default=[], choices=sorted(CANDIDATES))
     parser.add_argument("--default", default="tiny", choices=sorted(CANDIDATES))
     args = parser.parse_args()
@@ -127,6 +127,9 @@ def main() -> None:
                  {"what": "wait in next(loader), num_workers=1 (mean)",
                   "ms": 1e3 * share["wait_mean_s"],
                   "of_step": share["wait_mean_s"] / share["step_median_s"]},
+                 {"what": f"wait in next(loader), num_workers=1 (max of {args.loader_steps})",
+                  "ms": 1e3 * share["wait_max_s"],
+                  "of_step": share["wait_max_s"] / share["step_median_s"]},
                  {"what": f"{default} step while the worker renders (median)",
                   "ms": 1e3 * share["step_median_s"], "of_step": share["step_median_s"] / tiny}]
     targets = [{"target": "data loading < 5 % of step (mean wait)",
