@@ -21,13 +21,36 @@ ROOT = Path(__file__).resolve().parent
 HOST = "ResNet-18 (Monodepth2)"
 
 
-def accuracy(records: Path) -> dict[str, list[float]]:
-    """{label: [test abs_rel per seed]} of the speed-table records."""
-    out: dict[str, list[float]] = defaultdict(list)
+REFERENCE = "tiny"   # the preset a faster default must match in accuracy (issue 16)
+
+
+def accuracy(records: Path) -> dict[str, dict[int, float]]:
+    """{label: {seed: test abs_rel}} of the speed-table records."""
+    out: dict[str, dict[int, float]] = defaultdict(dict)
     for path in sorted(records.glob("*.json")):
         r = json.loads(path.read_text())
-        out[r["label"]].append(r["test"]["abs_rel"])
+        out[r["label"]][int(r["seed"])] = r["test"]["abs_rel"]
     return out
+
+
+def against_reference(scores: dict[int, float], ref: dict[int, float]) -> dict[str, object]:
+    """Paired differences to the reference preset over the seeds both have (mean and 95 %
+    t-interval, ddof = 1) and the verdict of issue 16's accuracy condition: the candidate's
+    mean within the reference's seed spread (its mean + one sample std) or better."""
+    from physdepth.physics_report import mean_ci
+    seeds = sorted(set(scores) & set(ref))
+    if len(seeds) < 2 or len(ref) < 2:
+        return {"paired_seeds": seeds, "delta": None, "delta_ci95": None, "verdict": "too few seeds"}
+    delta, half = mean_ci([scores[s] - ref[s] for s in seeds])
+    ref_mean, ref_sd = statistics.fmean(ref.values()), statistics.stdev(ref.values())
+    mean = statistics.fmean(scores[s] for s in seeds)
+    if half is not None and delta + half < 0:
+        verdict = "better"
+    elif mean <= ref_mean + ref_sd:
+        verdict = "within spread"
+    else:
+        verdict = "worse"
+    return {"paired_seeds": seeds, "delta": delta, "delta_ci95": half, "verdict": verdict}
 
 
 def main() -> None:
@@ -41,18 +64,27 @@ def main() -> None:
     ms = {r["model"]: r["ms"] for r in lat["rows"]}
     host = ms.get(HOST)
     rows = []
+    ref = acc.get(REFERENCE, {})
     for name, value in ms.items():
-        scores = acc.get(name, [])
-        rows.append({"model": name, "ms": value, "vs_host": value / host if host else None,
-                     "seeds": len(scores),
-                     "abs_rel": statistics.fmean(scores) if scores else None,
-                     "abs_rel_std": statistics.stdev(scores) if len(scores) > 1 else None})
-    print(f"| model | ms (B=1, {lat['size'][0]}×{lat['size'][1]}) | vs host | seeds | test abs_rel (night) |")
-    print("|---|---|---|---|---|")
+        per_seed = acc.get(name, {})
+        scores = list(per_seed.values())
+        row = {"model": name, "ms": value, "vs_host": value / host if host else None,
+               "seeds": sorted(per_seed), "per_seed": per_seed,
+               "abs_rel": statistics.fmean(scores) if scores else None,
+               "abs_rel_std": statistics.stdev(scores) if len(scores) > 1 else None}
+        if scores and name != REFERENCE:
+            row.update(against_reference(per_seed, ref))
+        rows.append(row)
+    print(f"| model | ms (B=1, {lat['size'][0]}×{lat['size'][1]}) | vs host | seeds | "
+          f"test abs_rel (night), mean ± std | vs {REFERENCE}: paired Δ ± 95 % | verdict |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         a = ("–" if r["abs_rel"] is None else f"{r['abs_rel']:.3f}"
              + (f" ± {r['abs_rel_std']:.3f}" if r["abs_rel_std"] is not None else ""))
-        print(f"| {r['model']} | {r['ms']:.0f} | {r['vs_host']:.2f} | {r['seeds']} | {a} |")
+        d = ("–" if r.get("delta") is None else f"{r['delta']:+.3f}"
+             + (f" ± {r['delta_ci95']:.3f}" if r.get("delta_ci95") is not None else ""))
+        v = r.get("verdict", "reference" if r["model"] == REFERENCE and r["abs_rel"] is not None else "–")
+        print(f"| {r['model']} | {r['ms']:.0f} | {r['vs_host']:.2f} | {len(r['seeds'])} | {a} | {d} | {v} |")
     from physdepth.io import write_json_atomic
     write_json_atomic(ROOT / "results" / "accuracy_latency.json",
                       {"latency_source": Path(args.latency).name, "rows": rows})
