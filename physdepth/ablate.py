@@ -147,6 +147,8 @@ class Budget:
     pretrained: str | None = None                   # a `physdepth pretrain` folder: the start of non-scratch rows
     val_every: int = 0                              # validation (learning curve) interval; 0: trainer default
     record: str | None = None                       # folder of committed per-run results (resume across machines)
+    preset: str = "tiny"                            # every row's model preset, whatever `physdepth train`'s default:
+                                                    # the recorded tables and the pretrained start are tiny's
 
 
 # A quicker subset (`--rows core`): the main comparison on every condition, Model B, one row
@@ -237,7 +239,8 @@ def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: 
            "--width", str(budget.width), "--batch-size", str(budget.batch_size), "--seed", str(seed),
            "--no-eval", "--no-progress", "--accelerator", "cpu", "--devices", "1",
            f"train.checkpoint_every={max(50, budget.steps // 4)}", "data.num_workers=1",
-           f"train.val_every={budget.val_every}", *start_overrides(row, budget),
+           f"train.val_every={budget.val_every}", f"model.preset={budget.preset}",
+           *start_overrides(row, budget),
            *row.overrides, *budget.extra]
     if (run_dir / "checkpoints" / "last.ckpt").is_file() and not (run_dir / "model.safetensors").is_file():
         cmd.append("--resume")

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import yaml
 
 from physdepth.ablate import ROWS, Budget, format_report, paired_deltas, run_ablation, select
 from physdepth.errors import UserError
@@ -44,6 +45,12 @@ def test_run_ablation_trains_scores_resumes_and_reports(tmp_path, monkeypatch) -
         assert 0 < res["test"]["abs_rel"] < 10 and -1 <= res["study"]["score"] <= 1
     saved = json.loads((tmp_path / "ablation.json").read_text())
     assert saved["constant"]["night"]["abs_rel"] > 0
+    # Every row trains the budget's preset (tiny), whatever `physdepth train` defaults to.
+    configs = sorted(tmp_path.rglob("config.yaml"))
+    assert len(configs) == 2
+    for cfg_file in configs:
+        model = yaml.safe_load(cfg_file.read_text())["model"]
+        assert (model["preset"], model["encoder"]) == ("tiny", "resnet18"), cfg_file
     # A second call finds every result on disk and trains nothing.
     mtimes = [p.stat().st_mtime for p in sorted(tmp_path.rglob("result.json"))]
     assert run_ablation(tmp_path, rows, TOY, jobs=1) == results
