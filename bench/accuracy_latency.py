@@ -35,8 +35,11 @@ def accuracy(records: Path) -> dict[str, dict[int, float]]:
 
 def against_reference(scores: dict[int, float], ref: dict[int, float]) -> dict[str, object]:
     """Paired differences to the reference preset over the seeds both have (mean and 95 %
-    t-interval, ddof = 1) and the verdict of issue 16's accuracy condition: the candidate's
-    mean within the reference's seed spread (its mean + one sample std) or better."""
+    t-interval, ddof = 1) and the verdict of issue 16's accuracy condition: "within spread" when
+    the candidate's mean lies within the reference's seed spread (its mean + one sample std) and
+    the paired interval does not lie wholly above 0; "worse" when either fails (same-seed runs
+    share their scenes, so a paired interval above 0 is a consistent loss even inside the
+    spread); "better" when the paired interval lies wholly below 0."""
     from physdepth.physics_report import mean_ci
     seeds = sorted(set(scores) & set(ref))
     if len(seeds) < 2 or len(ref) < 2:
@@ -44,12 +47,12 @@ def against_reference(scores: dict[int, float], ref: dict[int, float]) -> dict[s
     delta, half = mean_ci([scores[s] - ref[s] for s in seeds])
     ref_mean, ref_sd = statistics.fmean(ref.values()), statistics.stdev(ref.values())
     mean = statistics.fmean(scores[s] for s in seeds)
-    if half is not None and delta + half < 0:
+    if delta + half < 0:
         verdict = "better"
-    elif mean <= ref_mean + ref_sd:
-        verdict = "within spread"
-    else:
+    elif delta - half > 0 or mean > ref_mean + ref_sd:
         verdict = "worse"
+    else:
+        verdict = "within spread"
     return {"paired_seeds": seeds, "delta": delta, "delta_ci95": half, "verdict": verdict}
 
 

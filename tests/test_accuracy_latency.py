@@ -34,7 +34,9 @@ def test_paired_delta_and_interval(al):
 
 
 def test_verdicts(al):
-    assert al.against_reference({0: 0.31, 1: 0.35, 2: 0.33}, REF)["verdict"] == "within spread"
+    assert al.against_reference({0: 0.31, 1: 0.35, 2: 0.31}, REF)["verdict"] == "within spread"
+    # inside the spread on the mean, but worse by the same amount on every seed: a paired loss
+    assert al.against_reference({0: 0.31, 1: 0.35, 2: 0.33}, REF)["verdict"] == "worse"
     assert al.against_reference({0: 0.20, 1: 0.25, 2: 0.22}, REF)["verdict"] == "better"
     # one paired seed is not a spread
     assert al.against_reference({0: 0.10}, REF)["verdict"] == "too few seeds"
