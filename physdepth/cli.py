@@ -13,7 +13,7 @@ import sys
 from .errors import UserError
 
 COMMANDS = {
-    "train": "train a model (default: tiny preset on synthetic night data, then evaluate)",
+    "train": "train a model (default: lite preset on synthetic night data, then evaluate)",
     "evaluate": "Eigen metrics of a model on a dataset, protocol printed beside the table",
     "predict": "depth for images, folders and videos (PNG colour map, .npy metres, 16-bit PNG, .ply)",
     "study": "attenuation-robustness study (Alg. 1) of one or more depth models",

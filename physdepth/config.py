@@ -21,13 +21,13 @@ class ConfigError(ValueError):
 class ModelConfig:
     """The depth network, the Physical Prior Module and the pose network."""
 
-    preset: str = "tiny"
-    encoder: str = "resnet18"                  # timm model name of the base encoder
+    preset: str = "lite"                       # the default: see PRESETS
+    encoder: str = "mobilenetv4_conv_small"    # timm model name of the base encoder
     encoder_weights: str | None = None         # local .safetensors/.pth file, never a hub
     decoder_weights: str | None = None         # local .safetensors of the depth decoder (physdepth pretrain)
     neck_dim: int = 192                        # UniDepth-style neck width (1024 in paper presets)
     decoder_channels: list[int] = field(default_factory=lambda: [16, 24, 48, 64, 96])
-    decoder_block: str = "conv"                # conv: 3x3 convolutions (Monodepth2) | dw: 1x1 + depthwise 3x3
+    decoder_block: str = "dw"                  # conv: 3x3 convolutions (Monodepth2) | dw: 1x1 + depthwise 3x3
     attention_heads: int = 4
     num_scales: int = 4                        # multi-scale outputs (1, 1/2, 1/4, 1/8)
     use_ppm: bool = True                       # False: the base MDE model alone
@@ -35,7 +35,7 @@ class ModelConfig:
     ppm_encoder: str = "convnext_atto"
     ppm_weights: str | None = None
     ppm_channels: str = "R"                    # R, G, B, RG, RB, GB, RGB
-    ppm_resolution: str = "full"               # full | half: the ConvNeXt on the 2x2-pooled red channel
+    ppm_resolution: str = "half"               # full | half: the ConvNeXt on the 2x2-pooled red channel
     ppm_input: str = "fr"                      # "fr": learned f(R) (identity at init); "r": raw R
     fr_head: str = "local"                     # local: tone curve + 5x5 residual | wide: head on stride-8 features
     mu_mode: str = "global"                    # fixed | global (one learnable scalar) | pixel (a map)
@@ -133,14 +133,15 @@ class Config:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
 
 
-# The paper's presets; `tiny` is the CPU preset and the default.
+# The paper's presets and the CPU presets; `lite` is the default (DEFAULT_PRESET).
 PRESETS: dict[str, dict[str, Any]] = {
     # From scratch (no weights can be fetched here), a CNN learns structure in hundreds of steps
     # where a ViT-tiny did not: the default is a ResNet-18 pyramid. vit-tiny keeps the ViT path.
     "tiny": dict(encoder="resnet18", neck_dim=192, ppm_encoder="convnext_atto",
                  decoder_channels=[16, 24, 48, 64, 96]),
-    # Issue 16's lean candidate: 0.44x a Monodepth2 ResNet-18 at 192x640 B=1 on one CPU thread,
-    # PPM share 20 % (bench/results/candidates.json); its accuracy is judged in the speed table.
+    # The default (issue 16): 0.44x a Monodepth2 ResNet-18 at 192x640 B=1 on one CPU thread,
+    # PPM share 20 % (bench/results/candidates.json), night accuracy judged against tiny's in
+    # the speed table (bench/results/accuracy_latency.json).
     "lite": dict(encoder="mobilenetv4_conv_small", neck_dim=192, ppm_encoder="convnext_atto",
                  decoder_channels=[16, 24, 48, 64, 96], decoder_block="dw", ppm_resolution="half"),
     "vit-tiny": dict(encoder="vit_tiny_patch16_224", neck_dim=192, ppm_encoder="convnext_atto",
@@ -154,6 +155,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "midas": dict(encoder="vit_base_patch16_384", neck_dim=1024, ppm_encoder="convnext_tiny",
                   decoder_channels=[32, 64, 128, 256, 512]),
 }
+DEFAULT_PRESET = "lite"
 # Every preset names every lean option, so switching presets never keeps another's choice.
 for _preset in PRESETS.values():
     _preset.setdefault("decoder_block", "conv")

@@ -1,7 +1,7 @@
 import pytest
 
-from physdepth.config import (PRESETS, Config, ConfigError, apply_overrides, apply_preset,
-                              config_from_dict, load_config)
+from physdepth.config import (DEFAULT_PRESET, PRESETS, Config, ConfigError, apply_overrides,
+                              apply_preset, config_from_dict, load_config)
 
 
 def test_yaml_round_trip(tmp_path):
@@ -20,6 +20,14 @@ def test_presets_apply_and_unknown_refused():
         assert cfg.model.preset == name and cfg.model.encoder == PRESETS[name]["encoder"]
     with pytest.raises(ConfigError, match="unknown preset 'huge'"):
         apply_preset(Config(), "huge")
+
+
+def test_default_config_is_the_default_preset():
+    # A bare Config() and `--preset lite` must build the same network.
+    model = Config().model
+    assert model.preset == DEFAULT_PRESET == "lite"
+    assert {k: getattr(model, k) for k in PRESETS[DEFAULT_PRESET]} == PRESETS[DEFAULT_PRESET]
+    assert apply_preset(Config(), DEFAULT_PRESET) == Config()
 
 
 def test_overrides_are_typed():

@@ -6,10 +6,13 @@ import argparse
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `physdepth pretrain`."""
+    from ..config import DEFAULT_PRESET
     from ..pretrain import PretrainBudget
     d = PretrainBudget()
     parser.add_argument("--out", required=True, help="output folder for the weight files")
-    parser.add_argument("--preset", default="tiny", help="model preset whose parts are trained (default tiny)")
+    parser.add_argument("--preset", default=DEFAULT_PRESET,
+                        help=f"model preset whose parts are trained (default {DEFAULT_PRESET}; "
+                             "the deciding experiment's start is tiny's: --preset tiny)")
     parser.add_argument("--steps", type=int, default=d.steps, help=f"optimiser steps (default {d.steps})")
     parser.add_argument("--height", type=int, default=d.height, help=f"image height (default {d.height})")
     parser.add_argument("--width", type=int, default=d.width, help=f"image width (default {d.width})")

@@ -15,7 +15,7 @@ log = logging.getLogger(__name__)
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML config (sections model, loss, data, train)")
-    p.add_argument("--preset", help="model preset: tiny (default), vitb32, vitb16, convnext-t, midas")
+    p.add_argument("--preset", help="model preset: lite (default), tiny, vit-tiny, vitb32, vitb16, convnext-t, midas")
     p.add_argument("--data", help="synth:night (default) | synth:fog | folder:DIR | kitti:DIR | robotcar:DIR | nuscenes:DIR")
     p.add_argument("--max-steps", type=int, help="optimizer steps (default 600)")
     p.add_argument("--out", default="runs/physdepth", help="run directory (default runs/physdepth)")

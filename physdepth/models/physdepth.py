@@ -7,7 +7,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from physdepth.config import PRESETS, ModelConfig
+from physdepth.config import DEFAULT_PRESET, PRESETS, ModelConfig
 from physdepth.errors import UserError
 from physdepth.models.decoder import AttentionBlock, DepthDecoder, init_depth_head
 from physdepth.models.encoders import UniDepthNeck, build_encoder, crop_to, pad_to_multiple
@@ -92,7 +92,7 @@ class PhysDepth(nn.Module):
         return self.pose_net(target, sources)
 
 
-def model_config(preset: str = "tiny", **overrides: Any) -> ModelConfig:
+def model_config(preset: str = DEFAULT_PRESET, **overrides: Any) -> ModelConfig:
     """A ModelConfig from a preset name plus field overrides (unknown names -> UserError)."""
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
@@ -104,8 +104,9 @@ def model_config(preset: str = "tiny", **overrides: Any) -> ModelConfig:
     return dataclasses.replace(ModelConfig(), **{**PRESETS[preset], "preset": preset, **overrides})
 
 
-def create_model(preset: str = "tiny", **overrides: Any) -> PhysDepth:
-    """Build a PhysDepth model from a preset (tiny, vit-tiny, vitb32, vitb16, convnext-t, midas) and
+def create_model(preset: str = DEFAULT_PRESET, **overrides: Any) -> PhysDepth:
+    """Build a PhysDepth model from a preset (lite = the default, tiny, vit-tiny, vitb32, vitb16,
+    convnext-t, midas) and
     ModelConfig field overrides, e.g. ``create_model("tiny", use_ppm=False)``.
 
     Weights are random unless ``encoder_weights`` / ``ppm_weights`` name LOCAL files. The
