@@ -2,7 +2,7 @@
 Attenuation loss, for night, rain and fog.
 
     import physdepth
-    model = physdepth.create_model("tiny")            # a network to train or plug in
+    model = physdepth.create_model()                  # the default (lite) network to train or plug in
     predictor = physdepth.load("runs/physdepth")      # a trained model
     depth = predictor.predict(image)                  # (H, W) float32 metres
 """

@@ -99,7 +99,7 @@ def pretrain(out: str | Path, model_cfg=None, budget: PretrainBudget | None = No
 
     Args:
         out: output folder (created; its weight files are replaced).
-        model_cfg: a ``ModelConfig`` giving the encoder / decoder / PPM architecture (default tiny).
+        model_cfg: a ``ModelConfig`` giving the encoder / decoder / PPM architecture (default: the default preset).
         budget: steps, size, batch, lr and seeds.
         progress: a tqdm bar.
 

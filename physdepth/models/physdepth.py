@@ -107,7 +107,7 @@ def model_config(preset: str = DEFAULT_PRESET, **overrides: Any) -> ModelConfig:
 def create_model(preset: str = DEFAULT_PRESET, **overrides: Any) -> PhysDepth:
     """Build a PhysDepth model from a preset (lite = the default, tiny, vit-tiny, vitb32, vitb16,
     convnext-t, midas) and
-    ModelConfig field overrides, e.g. ``create_model("tiny", use_ppm=False)``.
+    ModelConfig field overrides, e.g. ``create_model("tiny", use_ppm=False)``; no name: the default preset.
 
     Weights are random unless ``encoder_weights`` / ``ppm_weights`` name LOCAL files. The
     ``midas`` preset is the MiDaS-style backbone (ViT-B/16 at 384, the family of MiDaS'
