@@ -226,9 +226,18 @@ def test_pretrain_writes_weights_that_load_into_base_and_ppm(tmp_path) -> None:
     base = build_model(apply_overrides(Config(), [*overrides, "model.use_ppm=false", "loss.rca=0"]))
     enc = load_file(str(tmp_path / "encoder.safetensors"))
     ppm = load_file(str(tmp_path / "ppm.safetensors"))
-    assert torch.equal(physdepth.encoder.backbone.conv1.weight, enc["conv1.weight"])
-    assert torch.equal(base.encoder.backbone.conv1.weight, enc["conv1.weight"])
-    assert torch.equal(physdepth.ppm.backbone.stem_0.weight, ppm["stem.0.weight"])
+    # Every tensor the built backbones hold is the file's (timm layout, any encoder: the
+    # features-only names map to the plain model's first keys; the head stays the file's own).
+    from physdepth.models.weights import timm_state_dict
+    cfg = Config().model
+
+    def holds(backbone, name: str, in_chans: int, file: dict) -> bool:
+        mapped = timm_state_dict(backbone, name, in_chans)
+        keys = list(mapped)[:len(backbone.state_dict())]
+        return len(keys) > 10 and all(torch.equal(mapped[k], file[k]) for k in keys)
+    assert holds(physdepth.encoder.backbone, cfg.encoder, 3, enc)
+    assert holds(base.encoder.backbone, cfg.encoder, 3, enc)
+    assert holds(physdepth.ppm.backbone, cfg.ppm_encoder, len(cfg.ppm_channels), ppm)
     # The PPM fusion starts at zero: PhysDepth from the start predicts what the base does.
     x = torch.rand(1, 3, 32, 64)
     torch.testing.assert_close(physdepth.eval()(x).depth, base.eval()(x).depth, rtol=1e-4, atol=1e-4)
