@@ -136,7 +136,7 @@ class Config:
 # The paper's presets and the CPU presets; `lite` is the default (DEFAULT_PRESET).
 PRESETS: dict[str, dict[str, Any]] = {
     # From scratch (no weights can be fetched here), a CNN learns structure in hundreds of steps
-    # where a ViT-tiny did not: the default is a ResNet-18 pyramid. vit-tiny keeps the ViT path.
+    # where a ViT-tiny did not: tiny is a ResNet-18 pyramid. vit-tiny keeps the ViT path.
     "tiny": dict(encoder="resnet18", neck_dim=192, ppm_encoder="convnext_atto",
                  decoder_channels=[16, 24, 48, 64, 96]),
     # The default (issue 16): 0.44x a Monodepth2 ResNet-18 at 192x640 B=1 on one CPU thread,
