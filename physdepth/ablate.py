@@ -149,6 +149,10 @@ class Budget:
     record: str | None = None                       # folder of committed per-run results (resume across machines)
     preset: str = "tiny"                            # every row's model preset, whatever `physdepth train`'s default:
                                                     # the recorded tables and the pretrained start are tiny's
+    accelerator: str = "cpu"                        # Lightning accelerator of each training (gpu: rows share the card)
+    precision: str | None = None                    # Lightning precision, e.g. bf16-mixed; None: the trainer's
+    workers: int = 1                                # data-loader workers per training
+    render_workers: int = 1                         # processes rendering the synthetic data once
 
 
 # A quicker subset (`--rows core`): the main comparison on every condition, Model B, one row
@@ -199,7 +203,8 @@ def prepare_data(out: Path, condition: str, budget: Budget) -> Path:
     root = out / "data" / f"{condition}-{budget.width}x{budget.height}"
     if not (root / "test.txt").is_file():
         write_synthetic(root, condition=condition, sequences=budget.sequences, frames=budget.frames,
-                        width=budget.width, height=budget.height, seed=1000)
+                        width=budget.width, height=budget.height, seed=1000,
+                        workers=budget.render_workers)
     return root
 
 
@@ -220,6 +225,23 @@ def start_overrides(row: Row, budget: Budget) -> list[str]:
     return pretrained_overrides(budget.pretrained)
 
 
+def train_command(row: Row, seed: int, data_root: Path, run_dir: Path, budget: Budget) -> list[str]:
+    """The `physdepth train` command line of one row and seed (with --resume when the run has a
+    checkpoint but no final weights)."""
+    cmd = [sys.executable, "-m", "physdepth", "train", "--data", f"folder:{data_root}",
+           "--out", str(run_dir), "--max-steps", str(budget.steps), "--height", str(budget.height),
+           "--width", str(budget.width), "--batch-size", str(budget.batch_size), "--seed", str(seed),
+           "--no-eval", "--no-progress", "--accelerator", budget.accelerator, "--devices", "1",
+           *(["--precision", budget.precision] if budget.precision else []),
+           f"train.checkpoint_every={max(50, budget.steps // 4)}", f"data.num_workers={budget.workers}",
+           f"train.val_every={budget.val_every}", f"model.preset={budget.preset}",
+           *start_overrides(row, budget),
+           *row.overrides, *budget.extra]
+    if (run_dir / "checkpoints" / "last.ckpt").is_file() and not (run_dir / "model.safetensors").is_file():
+        cmd.append("--resume")
+    return cmd
+
+
 def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: Budget, threads: int) -> dict:
     """Train one row in a subprocess (its own torch threads), then score it; returns its result.
 
@@ -234,16 +256,7 @@ def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: 
         if done is not None and done.is_file():
             return json.loads(done.read_text())
     t0 = time.time()
-    cmd = [sys.executable, "-m", "physdepth", "train", "--data", f"folder:{data_root}",
-           "--out", str(run_dir), "--max-steps", str(budget.steps), "--height", str(budget.height),
-           "--width", str(budget.width), "--batch-size", str(budget.batch_size), "--seed", str(seed),
-           "--no-eval", "--no-progress", "--accelerator", "cpu", "--devices", "1",
-           f"train.checkpoint_every={max(50, budget.steps // 4)}", "data.num_workers=1",
-           f"train.val_every={budget.val_every}", f"model.preset={budget.preset}",
-           *start_overrides(row, budget),
-           *row.overrides, *budget.extra]
-    if (run_dir / "checkpoints" / "last.ckpt").is_file() and not (run_dir / "model.safetensors").is_file():
-        cmd.append("--resume")
+    cmd = train_command(row, seed, data_root, run_dir, budget)
     if not (run_dir / "model.safetensors").is_file():
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -437,7 +450,9 @@ def format_report(results: list[dict], budget: Budget,
     for res in results:
         groups[(res["table"], res["condition"])][res["label"]].append(res)
     lines = [f"Budget: {budget.steps} steps, batch {budget.batch_size}, {budget.width}×{budget.height}, "
-             "tiny preset (ResNet-18 encoder, random init), Adam 2e-4; data: synthetic "
+             f"{budget.preset} preset, "
+             + ("rows from the day-pretrained start unless marked scratch" if budget.pretrained else "random init")
+             + f", Adam 2e-4, {budget.accelerator}; data: synthetic "
              f"({budget.sequences} sequences × {budget.frames} frames "
              f"per condition, seed 1000), {budget.eval_images} val / test images, study on "
              f"{budget.study_images} test images, β = 0…0.05 (11 levels). Metrics: median scaling, 0.001–80 m. "

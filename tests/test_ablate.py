@@ -6,7 +6,8 @@ import json
 import pytest
 import yaml
 
-from physdepth.ablate import ROWS, Budget, format_report, paired_deltas, run_ablation, select
+from physdepth.ablate import (ROWS, Budget, format_report, paired_deltas, run_ablation, select,
+                              train_command)
 from physdepth.errors import UserError
 
 TOY = Budget(steps=2, height=32, width=96, batch_size=2, sequences=2, frames=5, eval_images=2,
@@ -57,6 +58,21 @@ def test_run_ablation_trains_scores_resumes_and_reports(tmp_path, monkeypatch) -
     assert [p.stat().st_mtime for p in sorted(tmp_path.rglob("result.json"))] == mtimes
     report = format_report(results, TOY, saved["constant"])
     assert "| base | 2 |" in report and " ± " in report and "constant depth (reference)" in report
+
+
+def test_train_command_carries_the_budgets_device_precision_and_resume(tmp_path) -> None:
+    row = select("night:physics:base")[0]
+    cpu = train_command(row, 2, tmp_path / "data", tmp_path / "run", TOY)
+    flag = lambda cmd, name: cmd[cmd.index(name) + 1]  # noqa: E731
+    assert flag(cpu, "--accelerator") == "cpu" and "--precision" not in cpu and "--resume" not in cpu
+    assert flag(cpu, "--seed") == "2" and "data.num_workers=1" in cpu and "model.preset=tiny" in cpu
+    gpu_budget = Budget(steps=5000, height=192, width=640, accelerator="gpu", precision="bf16-mixed", workers=4)
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "run" / "checkpoints" / "last.ckpt").write_bytes(b"")
+    gpu = train_command(row, 0, tmp_path / "data", tmp_path / "run", gpu_budget)
+    assert flag(gpu, "--accelerator") == "gpu" and flag(gpu, "--precision") == "bf16-mixed"
+    assert (flag(gpu, "--height"), flag(gpu, "--width"), flag(gpu, "--max-steps")) == ("192", "640", "5000")
+    assert "data.num_workers=4" in gpu and gpu[-1] == "--resume"      # a checkpoint without weights resumes
 
 
 def test_paired_deltas_match_rows_by_seed() -> None:

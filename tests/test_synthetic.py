@@ -197,9 +197,18 @@ def test_folder_round_trip(tmp_path):
     assert np.abs(s["image"].numpy().transpose(1, 2, 0) - ref.rgb_clean[0]).mean() < 0.03
 
 
+def test_writer_in_parallel_writes_the_same_files(tmp_path):
+    kw = dict(condition="night", sequences=3, frames=3, width=48, height=16, seed=2, progress=False)
+    one = write_synthetic(tmp_path / "one", **kw)
+    two = write_synthetic(tmp_path / "two", workers=2, **kw)
+    files = sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file())
+    assert len(files) > 3 * 3 * 2 and files == sorted(p.relative_to(two) for p in two.rglob("*") if p.is_file())
+    assert all((one / f).read_bytes() == (two / f).read_bytes() for f in files)
+
+
 def test_writer_refuses_bad_values(tmp_path):
     for kw in ({"frames": 2}, {"sequences": 0}, {"width": 0}, {"height": -4}, {"condition": "hail"},
-               {"splits": ()}):
+               {"splits": ()}, {"workers": 0}):
         with pytest.raises(UserError):
             write_synthetic(tmp_path / "x", progress=False, **kw)
     (tmp_path / "file").write_text("")

@@ -26,6 +26,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(rows marked scratch do not)")
     p.add_argument("--val-every", type=int, default=0,
                    help="validate every N steps for the learning curves (default: the trainer's)")
+    p.add_argument("--accelerator", default="cpu", choices=("cpu", "gpu"),
+                   help="where each training runs (gpu: the --jobs trainings share one card)")
+    p.add_argument("--precision", help="Lightning precision of each training, e.g. bf16-mixed")
+    p.add_argument("--workers", type=int, default=1, help="data-loader workers per training")
     p.add_argument("--record", help="folder where each finished run's result is also written, and "
                    "found again (commit it to resume on another machine)")
 
@@ -42,12 +46,15 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--seeds {args.seeds!r}: expected integers like 0,1,2") from None
     if args.steps < 1 or args.jobs < 1:
         raise UserError("--steps and --jobs must be at least 1")
+    if args.workers < 0:
+        raise UserError(f"--workers {args.workers}: must be 0 or more")
     if args.pretrained:
         from ..pretrain import pretrained_overrides
         pretrained_overrides(args.pretrained)       # refuses a folder that is not one, now
     budget = Budget(steps=args.steps, height=args.height, width=args.width, seeds=seeds,
                     repeat_tables=tuple(args.repeat.split(",")), pretrained=args.pretrained,
-                    val_every=args.val_every, record=args.record)
+                    val_every=args.val_every, record=args.record, accelerator=args.accelerator,
+                    precision=args.precision, workers=args.workers)
     results = run_ablation(args.out, select(args.rows), budget, jobs=args.jobs, threads=args.threads)
     import json
     constants = json.loads((Path(args.out) / "ablation.json").read_text())["constant"]

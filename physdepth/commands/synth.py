@@ -18,6 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     parser.add_argument("--splits", nargs="+", default=["train", "val", "test"],
                         help="split files to write; whole sequences are assigned to one split each")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes rendering clips in parallel (same files; default 1)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -27,7 +29,8 @@ def run(args: argparse.Namespace) -> int:
     check_output_dir(args.out, "--out")  # before any rendering
     root = write_synthetic(args.out, condition=args.condition, sequences=args.sequences,
                            frames=args.frames, width=args.width, height=args.height, seed=args.seed,
-                           splits=tuple(args.splits), progress=not args.no_progress)
+                           splits=tuple(args.splits), progress=not args.no_progress,
+                           workers=args.workers)
     print(f"wrote {args.sequences} x {args.frames} {args.condition} frames "
           f"({args.width}x{args.height}) to {root}")
     return 0

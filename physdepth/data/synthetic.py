@@ -179,16 +179,32 @@ def assign_splits(n_sequences: int, splits: tuple[str, ...]) -> dict[str, list[i
     return out
 
 
+def _write_sequence(root: Path, s: int, frames: int, height: int, width: int, condition: str,
+                    seed: int) -> int:
+    """Render and write clip ``s`` (its own random streams: any order, any process)."""
+    cond = get_condition(condition)
+    street, poses, dist = scene_for((seed, _WRITER_STREAM, s), frames)
+    seq = f"seq{s:03d}"
+    for f in range(frames):        # one frame at a time keeps memory flat for long clips
+        fr = render_frames(street, poses[f:f + 1], height, width, cond,
+                           (seed, _WRITER_STREAM, s, _cond_code(cond.name), f), clean=False)
+        write_frame(root, seq, f, fr.rgb[0], fr.depth[0])
+    write_sequence_meta(root, seq, [float(d) for d in dist], cond.name)
+    return frames
+
+
 def write_synthetic(out: str | Path, condition: str = "night", sequences: int = 4, frames: int = 10,
                     width: int = 320, height: int = 96, seed: int = 0,
-                    splits: tuple[str, ...] = ("train", "val", "test"), progress: bool = True) -> Path:
+                    splits: tuple[str, ...] = ("train", "val", "test"), progress: bool = True,
+                    workers: int = 1) -> Path:
     """Render `sequences` clips of `frames` frames and write them in the generic folder format
-    (calib.json, <split>.txt, seqNNN/rgb, seqNNN/depth, seqNNN/speed.txt, seqNNN/condition.txt)."""
+    (calib.json, <split>.txt, seqNNN/rgb, seqNNN/depth, seqNNN/speed.txt, seqNNN/condition.txt).
+    ``workers`` > 1 renders clips in that many processes; the files are the same either way."""
     from tqdm import tqdm
 
     cond = get_condition(condition)
     _check_size(height, width)
-    for name, v, low in (("sequences", sequences, 1), ("frames", frames, 3)):
+    for name, v, low in (("sequences", sequences, 1), ("frames", frames, 3), ("workers", workers, 1)):
         if not isinstance(v, (int, np.integer)) or v < low:
             raise UserError(f"synthetic {name} must be an integer of at least {low}, got {v!r}")
     if not splits or len(set(splits)) != len(splits) or not all(isinstance(s, str) and s.strip() and s.isidentifier() for s in splits):
@@ -199,15 +215,18 @@ def write_synthetic(out: str | Path, condition: str = "night", sequences: int = 
     root.mkdir(parents=True, exist_ok=True)
     write_calib(root / "calib.json", intrinsics(height, width))
     bar = tqdm(total=sequences * frames, desc=f"synth {cond.name}", unit="frame", disable=not progress)
-    for s in range(sequences):
-        street, poses, dist = scene_for((seed, _WRITER_STREAM, s), frames)
-        seq = f"seq{s:03d}"
-        for f in range(frames):        # one frame at a time keeps memory flat for long clips
-            fr = render_frames(street, poses[f:f + 1], height, width, cond,
-                               (seed, _WRITER_STREAM, s, _cond_code(cond.name), f), clean=False)
-            write_frame(root, seq, f, fr.rgb[0], fr.depth[0])
-            bar.update(1)
-        write_sequence_meta(root, seq, [float(d) for d in dist], cond.name)
+    args = [(root, s, frames, height, width, cond.name, seed) for s in range(sequences)]
+    if workers == 1:
+        for a in args:
+            bar.update(_write_sequence(*a))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        # spawn: a fresh interpreter per worker, safe beside torch's threads in this process
+        with ProcessPoolExecutor(max_workers=min(workers, sequences),
+                                 mp_context=multiprocessing.get_context("spawn")) as pool:
+            for done in pool.map(_write_sequence, *zip(*args)):
+                bar.update(done)
     bar.close()
     for split, seqs in assign_splits(sequences, tuple(splits)).items():
         write_split(root, split, [(f"seq{s:03d}", f) for s in seqs for f in range(1, frames - 1)])
