@@ -108,6 +108,46 @@ def test_every_rca_parameter_receives_a_gradient_at_the_default() -> None:
     assert all(g is None or float(g.abs().sum()) == 0 for g in depth_path)
 
 
+def _train_steps(overrides: list[str], start: dict[str, torch.Tensor] | None = None,
+                 steps: int = 3) -> tuple[torch.nn.Module, torch.Tensor]:
+    """Build (the shared weights copied from `start` when given), then `steps` Adam steps of
+    the full objective on one batch: the model and its depth on that batch."""
+    cfg = apply_overrides(Config(), overrides)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    if start is not None:
+        missing = model.load_state_dict(start, strict=False).missing_keys
+        assert all(k.startswith(("ppm.local", "ppm.mu_scalar", "ppm.lam_scalar")) for k in missing), missing
+    batch = _batch()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for _ in range(steps):
+        out = model(batch["image"])
+        axisangle, translation = model.pose(batch["image"], batch["sources"])
+        loss = compute_losses(batch, out, axisangle, translation, cfg.loss)["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        return model, model(batch["image"]).depth
+
+
+def test_detached_rca_trains_the_same_depth_network_as_ppm_alone() -> None:
+    """PhysDepth (detached) and +PPM differ in the RCA term alone. From the same weights, the
+    detached term leaves the depth training untouched, to the bit; attached, it moves the depth.
+    So a detached row's depth gain over base is the PPM's (the rows' starts still differ: the
+    RCA heads are drawn from the same random stream before the decoder)."""
+    start = {k: v.clone() for k, v in _train_steps(["loss.rca=0"], steps=0)[0].state_dict().items()}
+    ppm, depth_ppm = _train_steps(["loss.rca=0"], start)
+    detached, depth_detached = _train_steps(["loss.rca=1.0", "loss.rca_detach_target=true"], start)
+    _, depth_attached = _train_steps(["loss.rca=1.0", "loss.rca_detach_target=false"], start)
+    shared = dict(ppm.named_parameters())
+    for name, p in detached.named_parameters():
+        if name in shared:
+            assert torch.equal(p, shared[name]), name
+    assert torch.equal(depth_detached, depth_ppm)
+    assert not torch.equal(depth_attached, depth_ppm)
+
+
 def test_attached_rca_reaches_the_decoder_depth() -> None:
     grads = _rca_grads(["loss.rca_detach_target=false"])
     decoder = [g for n, g in grads.items() if n.startswith("decoder.heads")]
