@@ -13,9 +13,8 @@ the rows it finished, and the same command resumes. The data are rendered on the
 (card, per-row test metrics and transfer, wall times) goes to RESULTS/gpu_decide.json and the
 markdown tables to RESULTS/report.md (with --smoke: bench/results/gpu_decide_smoke.json).
 
-Before a device call: the tracked tree is ~70 MB, of which the pretrained start is 66 MB, and
-64 MiB travels. Drop the encoder's unused `fc` tensors or carry the start compressed; see
-BENCHMARKS.md, "GPU".
+The tracked tree (66.4 MB, 63 MB of it the pretrained start) must stay under the 64 MiB that
+travels to a device; see BENCHMARKS.md, "GPU".
 """
 from __future__ import annotations
 

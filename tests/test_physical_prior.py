@@ -278,6 +278,11 @@ def test_pretrain_writes_weights_that_load_into_base_and_ppm(tmp_path) -> None:
     assert holds(physdepth.encoder.backbone, cfg.encoder, 3, enc)
     assert holds(base.encoder.backbone, cfg.encoder, 3, enc)
     assert holds(physdepth.ppm.backbone, cfg.ppm_encoder, len(cfg.ppm_channels), ppm)
+    # No random classifier is stored: the files hold what was trained (and what timm needs).
+    import timm
+    for name, file in ((cfg.encoder, enc), (cfg.ppm_encoder, ppm)):
+        head = timm.models.get_pretrained_cfg_value(name, "classifier")
+        assert head and not any(k.startswith(head + ".") for k in file), name
     # The PPM fusion starts at zero: PhysDepth from the start predicts what the base does.
     x = torch.rand(1, 3, 32, 64)
     torch.testing.assert_close(physdepth.eval()(x).depth, base.eval()(x).depth, rtol=1e-4, atol=1e-4)

@@ -51,6 +51,13 @@ def crop_to(x: torch.Tensor, size: tuple[int, int], scale: int = 1) -> torch.Ten
     return x[..., :h, :w]
 
 
+def is_classifier_key(name: str, key: str) -> bool:
+    """Whether ``key`` of timm model ``name``'s state dict belongs to its classifier head."""
+    heads = timm.models.get_pretrained_cfg_value(name, "classifier") or ()
+    heads = (heads,) if isinstance(heads, str) else tuple(heads)
+    return any(key == h or key.startswith(h + ".") for h in heads)
+
+
 def create_timm(name: str, weights: str | None = None, **kwargs: Any) -> nn.Module:
     """Create a timm model, random-initialised or from a LOCAL weight file.
 
@@ -78,9 +85,7 @@ def create_timm(name: str, weights: str | None = None, **kwargs: Any) -> nn.Modu
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise UserError(f"{path}: cannot load weights into {name} ({first[:200]})") from exc
     # A dropped / re-initialised classifier is expected; any other missing tensor is not.
-    heads = timm.models.get_pretrained_cfg_value(name, "classifier") or ()
-    heads = (heads,) if isinstance(heads, str) else tuple(heads)
-    missing = [k for k in missing if not any(k == h or k.startswith(h + ".") for h in heads)]
+    missing = [k for k in missing if not is_classifier_key(name, k)]
     if missing:
         raise UserError(f"{path}: not weights of {name} ({len(missing)} tensors missing, e.g. "
                         f"{', '.join(missing[:3])})")

@@ -26,12 +26,14 @@ def timm_state_dict(features_model: nn.Module, name: str, in_chans: int) -> dict
     """The state of a timm ``features_only`` backbone under the keys of the plain timm model.
 
     timm's feature wrappers keep the tensors in the model's order but flatten module names
-    (``stages.0`` → ``stages_0``); the plain model's first keys are the same tensors. Tensors the
-    feature pyramid lacks (the classifier head) keep the plain model's initial values, so the
-    file is a complete timm checkpoint."""
+    (``stages.0`` → ``stages_0``); the plain model's first keys are the same tensors. The
+    classifier is left out (it would hold random numbers: 2 MB for ResNet-18); timm drops a
+    missing classifier on load, as for any checkpoint of another class count. Other tensors
+    the feature pyramid lacks (e.g. a head norm) keep the plain model's initial values."""
+    from .encoders import is_classifier_key
     plain = timm.create_model(name, pretrained=False, in_chans=in_chans).state_dict()
     feats = features_model.state_dict()
-    out = dict(plain)
+    out = {k: v for k, v in plain.items() if not is_classifier_key(name, k)}
     for (fkey, tensor), pkey in zip(feats.items(), plain):
         if plain[pkey].shape != tensor.shape:
             raise UserError(f"cannot map {name} feature weights: {fkey} {tuple(tensor.shape)} vs "
