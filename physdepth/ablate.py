@@ -270,12 +270,20 @@ def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: 
               "seed": seed, "overrides": list(row.overrides), "scratch": row.scratch,
               "pretrained": bool(start_overrides(row, budget)), "train_seconds": round(train_s, 1),
               **score_run(run_dir, data_root, budget, transfer),
-              "curve": learning_curve(run_dir)}
+              "curve": learning_curve(run_dir), "resumed": was_resumed(run_dir)}
     from .io import write_json_atomic
     write_json_atomic(result_path, result)
     if record is not None:
         write_json_atomic(record, result)
     return result
+
+
+def was_resumed(run_dir: Path) -> bool:
+    """Whether the run's last training launch continued from a checkpoint (Lightning says so in
+    train.log). Its data order then restarts: the loader is not resumable, so a resumed run is
+    the same recipe with a different sample order after the break."""
+    log = run_dir / "train.log"
+    return log.is_file() and "Restored all states from the checkpoint" in log.read_text(errors="replace")
 
 
 def learning_curve(run_dir: Path) -> list[dict]:

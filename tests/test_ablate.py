@@ -7,7 +7,7 @@ import pytest
 import yaml
 
 from physdepth.ablate import (ROWS, Budget, format_report, paired_deltas, run_ablation, select,
-                              train_command)
+                              train_command, was_resumed)
 from physdepth.errors import UserError
 
 TOY = Budget(steps=2, height=32, width=96, batch_size=2, sequences=2, frames=5, eval_images=2,
@@ -44,6 +44,7 @@ def test_run_ablation_trains_scores_resumes_and_reports(tmp_path, monkeypatch) -
     for res in results:
         assert set(res) >= {"val", "test", "study", "train_seconds"}
         assert 0 < res["test"]["abs_rel"] < 10 and -1 <= res["study"]["score"] <= 1
+        assert res["resumed"] is False                    # trained in one go
     saved = json.loads((tmp_path / "ablation.json").read_text())
     assert saved["constant"]["night"]["abs_rel"] > 0
     # Every row trains the budget's preset (tiny), whatever `physdepth train` defaults to.
@@ -73,6 +74,10 @@ def test_train_command_carries_the_budgets_device_precision_and_resume(tmp_path)
     assert flag(gpu, "--accelerator") == "gpu" and flag(gpu, "--precision") == "bf16-mixed"
     assert (flag(gpu, "--height"), flag(gpu, "--width"), flag(gpu, "--max-steps")) == ("192", "640", "5000")
     assert "data.num_workers=4" in gpu and gpu[-1] == "--resume"      # a checkpoint without weights resumes
+    # The record says so: Lightning's restore line in the run's train.log.
+    assert not was_resumed(tmp_path / "run")
+    (tmp_path / "run" / "train.log").write_text("INFO lightning: Restored all states from the checkpoint at x\n")
+    assert was_resumed(tmp_path / "run")
 
 
 def test_paired_deltas_match_rows_by_seed() -> None:
