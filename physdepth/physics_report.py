@@ -69,7 +69,9 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
         if r["table"] == "physics":
             rows[r["condition"]][r["label"]].append(r)
     lines = ["Values are the mean over seeds ± the half-width of the 95 % t-interval (sample std, "
-             "ddof = 1); one value: one seed. Test abs_rel with median scaling, 48 test images a split.", ""]
+             "ddof = 1); one value: one seed. Test abs_rel with median scaling, 48 test images a split. "
+             "A seed marked * resumed from a checkpoint after a break: the same recipe, but the "
+             "loader's sample order restarts there.", ""]
     for cond, by_label in rows.items():
         head = " | ".join(f"test {s}" for s in splits)
         lines += [f"#### Trained on {cond}", "",
@@ -84,7 +86,7 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
             is_ref = label in ("base", "base (scratch)")
             delta = "reference" if is_ref else (_fmt(deltas, signed=True) if deltas else "–")
             cells = " | ".join(_fmt([_test(r, s) for r in rs]) for s in splits)
-            lines.append(f"| {label} | {','.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} | "
+            lines.append(f"| {label} | {','.join(str(r['seed']) + ('*' if r.get('resumed') else '') for r in sorted(rs, key=lambda r: r['seed']))} | "
                          f"{cells} | {_fmt([_d_r(r) for r in rs])} | "
                          f"{_fmt([r['study']['score'] for r in rs if r['study'].get('n_scored', 1)])} | {delta} |")
             if not is_ref and deltas:

@@ -32,7 +32,7 @@ def test_verdict_reads_the_interval() -> None:
 
 
 def test_report_pairs_rows_with_base_by_seed_and_lists_references(tmp_path) -> None:
-    results = [_run("base", 0, "night", 0.50), _run("base", 1, "night", 0.60),
+    results = [_run("base", 0, "night", 0.50), {**_run("base", 1, "night", 0.60), "resumed": True},
                _run("PhysDepth (attached)", 1, "night", 0.55, d_r=0.7),
                _run("PhysDepth (attached)", 0, "night", 0.45, d_r=0.8),
                {**_run("other table", 0, "night", 0.1), "table": "main"}]
@@ -42,6 +42,7 @@ def test_report_pairs_rows_with_base_by_seed_and_lists_references(tmp_path) -> N
     assert "| 0,1 |" in row and "0.500 ± " in row and "0.750 ± " in row    # test mean, d_R mean
     assert row.rstrip().endswith("-0.050 ± 0.000 |")                       # paired: −0.05, −0.05 (signed)
     assert "better than base" in text and "other table" not in text
+    assert "| base | 0,1* |" in text                                      # the resumed seed is marked
     assert "*constant depth* | – | 0.680 | 0.690 |" in text and "0.490 | – |" in text
     png = plot_curves(results, tmp_path / "curves.png", {"night": 0.6})
     assert png.stat().st_size > 1000
