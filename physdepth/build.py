@@ -10,6 +10,8 @@ from typing import Any
 
 from torch import nn
 
+from .errors import UserError
+
 log = logging.getLogger(__name__)
 
 
@@ -29,6 +31,9 @@ def build_model(cfg: Any) -> nn.Module:
         from .models.physdepth import PhysDepth
         model = PhysDepth(cfg.model, rca_outputs=cfg.loss.rca > 0)
         model.rca_form, model.rca_g = cfg.loss.rca_form, cfg.loss.g
+    weight = cfg.loss.rca_attach_weight
+    if weight is not None and not (isinstance(weight, (int, float)) and 0 <= weight < float("inf")):
+        raise UserError(f"loss.rca_attach_weight={weight!r}: must be a number >= 0 (or null: loss.rca)")
     warn_if_rca_inert(cfg, model)
     return model
 
@@ -39,7 +44,7 @@ def rca_is_inert(cfg: Any, model: nn.Module) -> bool:
     ppm = getattr(model, "ppm", None)
     if not (cfg.model.use_ppm and cfg.loss.rca > 0 and ppm is not None):
         return False
-    return not ppm.has_rca_parameters() and cfg.loss.rca_detach_target
+    return not ppm.has_rca_parameters() and cfg.loss.rca_detach_target and cfg.loss.rca_attach_after < 0
 
 
 def warn_if_rca_inert(cfg: Any, model: nn.Module) -> None:

@@ -70,6 +70,11 @@ class LossConfig:
     rca_form: str = "exp"                      # exp | linear | quadratic
     g: float = 1.3938
     rca_detach_target: bool = True
+    # From this training step on, RCA's gradient also reaches the depth (d_ES attached), at
+    # weight rca_attach_weight (None: loss.rca). -1: never (rca_detach_target alone decides).
+    # Detached first, d_R can learn before it pulls on the depth.
+    rca_attach_after: int = -1
+    rca_attach_weight: float | None = None
     rca_fidelity: float = 0.0                  # weight of |f(R) - R| (keeps f(R) a radiance)
     rca_normalise: bool = True
 

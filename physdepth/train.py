@@ -17,7 +17,7 @@ from .config import Config, config_from_dict
 from .data.registry import build_dataset
 from .data.sampler import ResumableSampler
 from .errors import UserError
-from .losses.objective import compute_losses
+from .losses.objective import compute_losses, loss_config_at
 from .build import build_model
 
 log = logging.getLogger(__name__)
@@ -108,7 +108,8 @@ class PhysDepthModule(L.LightningModule):
             batch = hflip_batch(batch, torch.rand(batch["image"].shape[0]) < 0.5)
         output = self.model(self._network_input(batch))
         axisangle, translation = self.model.pose(batch["image"], batch["sources"])
-        result = compute_losses(batch, output, axisangle, translation, self.cfg.loss,
+        result = compute_losses(batch, output, axisangle, translation,
+                                loss_config_at(self.cfg.loss, self.global_step),
                                 min_depth=self.cfg.model.min_depth, max_depth=self.cfg.model.max_depth)
         loss = result["loss"]
         if not torch.isfinite(loss):

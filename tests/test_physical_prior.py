@@ -12,6 +12,7 @@ import torch.nn.functional as F
 
 from physdepth.build import build_model, rca_is_inert
 from physdepth.config import Config, apply_overrides
+from physdepth.errors import UserError
 from physdepth.losses.objective import compute_losses
 from physdepth.losses.rca import DEPTH_FLOOR, attenuation_forward, rca_depth, rca_loss, rca_valid
 from physdepth.models.ppm import PhysicalPriorModule
@@ -80,17 +81,20 @@ def _batch(b: int = 2, h: int = 32, w: int = 96) -> dict:
             "distance": torch.full((b, 2), 0.8)}
 
 
-def _rca_grads(overrides: list[str]) -> dict[str, torch.Tensor | None]:
+def _rca_grads(overrides: list[str], schedule: bool = False) -> dict[str, torch.Tensor | None]:
     """Gradients of the RCA term alone, after one Adam step (at the exact start the layers
-    behind a zero-initialised output conv have a zero gradient by construction)."""
+    behind a zero-initialised output conv have a zero gradient by construction); ``schedule``:
+    the loss settings of each step as training applies them (`loss_config_at`)."""
+    from physdepth.losses.objective import loss_config_at
     cfg = apply_overrides(Config(), ["loss.photometric=0", "loss.velocity=0", "loss.smoothness=0",
                                      *overrides])
     model = build_model(cfg)
     batch = _batch()
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    for _ in range(2):
+    for step in range(2):
         opt.zero_grad(set_to_none=True)
-        compute_losses(batch, model(batch["image"]), None, None, cfg.loss)["loss"].backward()
+        loss_cfg = loss_config_at(cfg.loss, step) if schedule else cfg.loss
+        compute_losses(batch, model(batch["image"]), None, None, loss_cfg)["loss"].backward()
         opt.step()
     return {n: p.grad for n, p in model.named_parameters()}
 
@@ -146,6 +150,21 @@ def test_detached_rca_trains_the_same_depth_network_as_ppm_alone() -> None:
             assert torch.equal(p, shared[name]), name
     assert torch.equal(depth_detached, depth_ppm)
     assert not torch.equal(depth_attached, depth_ppm)
+
+
+def test_rca_attaches_to_the_depth_at_its_step_and_weight() -> None:
+    from physdepth.losses.objective import loss_config_at
+    loss = apply_overrides(Config(), ["loss.rca_attach_after=500", "loss.rca_attach_weight=0.1"]).loss
+    before, after = loss_config_at(loss, 499), loss_config_at(loss, 500)
+    assert (before.rca_detach_target, before.rca) == (True, 1.0)
+    assert (after.rca_detach_target, after.rca) == (False, 0.1)
+    assert loss_config_at(Config().loss, 10 ** 6) == Config().loss          # default: never attaches
+    # At the switch the RCA gradient reaches the decoder's depth head; before it, it does not.
+    grads = _rca_grads(["loss.rca_attach_after=0", "loss.rca_detach_target=true"], schedule=True)
+    assert any(g is not None and float(g.abs().sum()) > 0
+               for n, g in grads.items() if n.startswith("decoder.heads"))
+    with pytest.raises(UserError, match="rca_attach_weight"):
+        build_model(apply_overrides(Config(), ["loss.rca_attach_weight=-1"]))
 
 
 def test_attached_rca_reaches_the_decoder_depth() -> None:

@@ -5,6 +5,7 @@ photometric or velocity term), is not computed at all.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import torch
@@ -101,6 +102,15 @@ def smoothness_term(image: torch.Tensor, disparities: list[torch.Tensor]) -> tor
             img = F.interpolate(image, size=disp.shape[-2:], mode="area")
         total.append(smoothness_loss(disp, img, scale))
     return torch.stack(total).mean()
+
+
+def loss_config_at(cfg: LossConfig, step: int) -> LossConfig:
+    """The loss settings in force at training step ``step``: from ``cfg.rca_attach_after`` on
+    (when >= 0) the RCA term reaches the depth, at ``cfg.rca_attach_weight`` (default ``cfg.rca``)."""
+    if cfg.rca_attach_after < 0 or step < cfg.rca_attach_after or cfg.rca <= 0:
+        return cfg
+    weight = cfg.rca if cfg.rca_attach_weight is None else float(cfg.rca_attach_weight)
+    return dataclasses.replace(cfg, rca_detach_target=False, rca=weight)
 
 
 def compute_losses(batch: dict, output: Any, axisangle: torch.Tensor | None,
