@@ -95,7 +95,7 @@ def _rows() -> list[Row]:
         add("physics", "PhysDepth old default (pixel μ λ; wide f(R); detached)", OLD_DEFAULT, cond)
         add("physics", "PhysDepth mu fixed (detached)", [*DETACHED, "model.mu_mode=fixed"], cond)
         # d_R learns detached first (fog: 0.40 at 1000 steps), then pulls gently on the depth.
-        add("physics", "PhysDepth detached, attached from step 500 at 0.1",
+        add("physics", "PhysDepth attached from step 500 at weight 0.1",
             [*DETACHED, "loss.rca_attach_after=500", "loss.rca_attach_weight=0.1"], cond)
     for cond in ("night", "fog"):
         add("main", "base", BASE, cond)
