@@ -27,6 +27,8 @@ def test_every_paper_table_has_rows_and_rows_differ() -> None:
     assert {r.condition for r in ROWS if r.table == "main"} == {"night", "fog", "day"}
     keys = [r.key for r in ROWS]
     assert len(keys) == len(set(keys))
+    assert not [k for k in keys if "," in k]              # --rows takes a comma list of keys
+    assert [r.key for r in select(",".join(keys[:3]))] == keys[:3]
     # No two rows of one experiment train the same thing (the physics and speed tables repeat
     # some of the paper tables' settings at their own budget, the physics one from another start).
     overrides = [(r.table if r.table in ("physics", "speed") else "", r.scratch, r.condition, r.overrides)
