@@ -260,14 +260,18 @@ def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: 
             return json.loads(done.read_text())
     t0 = time.time()
     cmd = train_command(row, seed, data_root, run_dir, budget)
-    if not (run_dir / "model.safetensors").is_file():
+    trained_here = not (run_dir / "model.safetensors").is_file()
+    if trained_here:
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
         run_dir.mkdir(parents=True, exist_ok=True)
         with open(run_dir / "train.log", "w") as log:
             proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
         if proc.returncode != 0:
             raise RuntimeError(f"row {row.key} seed {seed} failed: see {run_dir / 'train.log'}")
-    train_s = time.time() - t0
+    # Trained by an earlier call that stopped before scoring: its last launch's wall time, from
+    # the config it wrote at the start to the weights it wrote at the end.
+    train_s = (time.time() - t0 if trained_here else
+               (run_dir / "model.safetensors").stat().st_mtime - (run_dir / "config.yaml").stat().st_mtime)
     transfer = {c: r for c, r in roots.items() if c != row.condition} if row.table == "physics" else {}
     result = {"row": row.key, "table": row.table, "label": row.label, "condition": row.condition,
               "seed": seed, "overrides": list(row.overrides), "scratch": row.scratch,

@@ -59,6 +59,17 @@ def test_run_ablation_trains_scores_resumes_and_reports(tmp_path, monkeypatch) -
     mtimes = [p.stat().st_mtime for p in sorted(tmp_path.rglob("result.json"))]
     assert run_ablation(tmp_path, rows, TOY, jobs=1) == results
     assert [p.stat().st_mtime for p in sorted(tmp_path.rglob("result.json"))] == mtimes
+    # A run trained by a call that stopped before scoring is scored without training again; its
+    # train time is the training's own (config written at the start, weights at the end).
+    first = sorted(tmp_path.rglob("result.json"))[0]
+    first.unlink()
+    rescored = run_ablation(tmp_path, rows, TOY, jobs=1)
+    assert [r["test"] for r in rescored] == [r["test"] for r in results]
+    run = first.parent
+    again = next(r for r in rescored if f"-s{r['seed']}" == run.name[-3:])
+    assert again["train_seconds"] == pytest.approx(
+        (run / "model.safetensors").stat().st_mtime - (run / "config.yaml").stat().st_mtime, abs=0.2)
+    assert again["train_seconds"] > 0
     report = format_report(results, TOY, saved["constant"])
     assert "| base | 2 |" in report and " ± " in report and "constant depth (reference)" in report
 
