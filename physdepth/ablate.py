@@ -287,28 +287,31 @@ def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: 
 
 def was_resumed(run_dir: Path) -> bool:
     """Whether the run's last training launch continued from a checkpoint (Lightning says so in
-    train.log). Its data order then restarts: the loader is not resumable, so a resumed run is
-    the same recipe with a different sample order after the break."""
+    train.log). The training continues exactly (tests/test_kill_resume.py); what a break cost
+    runs trained before `keep_earlier_metrics` existed is the learning curve logged before it."""
     log = run_dir / "train.log"
     return log.is_file() and "Restored all states from the checkpoint" in log.read_text(errors="replace")
 
 
 def learning_curve(run_dir: Path) -> list[dict]:
-    """Validation points logged during training (logs/metrics.csv): step, val abs_rel and,
-    with a PPM, d_R's own val abs_rel."""
+    """Validation points logged during training: step, val abs_rel and, with a PPM, d_R's own
+    val abs_rel. Read from logs/metrics.csv and, for a resumed run, the parts logged before each
+    break (metrics.part1.csv, ...), in order; a step logged twice keeps its later value."""
     import csv
-    path = run_dir / "logs" / "metrics.csv"
-    if not path.is_file():
-        return []
-    points = []
-    with open(path) as f:
-        for line in csv.DictReader(f):
-            if line.get("val/abs_rel"):
-                point = {"step": int(line["step"]), "val_abs_rel": float(line["val/abs_rel"])}
-                if line.get("val/d_r_abs_rel"):
-                    point["val_d_r_abs_rel"] = float(line["val/d_r_abs_rel"])
-                points.append(point)
-    return points
+    logs = run_dir / "logs"
+    parts = sorted(logs.glob("metrics.part*.csv"), key=lambda p: int(p.stem.removeprefix("metrics.part")))
+    points: dict[int, dict] = {}
+    for path in [*parts, logs / "metrics.csv"]:
+        if not path.is_file():
+            continue
+        with open(path) as f:
+            for line in csv.DictReader(f):
+                if line.get("val/abs_rel"):
+                    point = {"step": int(line["step"]), "val_abs_rel": float(line["val/abs_rel"])}
+                    if line.get("val/d_r_abs_rel"):
+                        point["val_d_r_abs_rel"] = float(line["val/d_r_abs_rel"])
+                    points[point["step"]] = point
+    return [points[s] for s in sorted(points)]
 
 
 def _score(predict_fn: Any, data_root: Path, split: str, budget: Budget, name: str | None = None

@@ -70,8 +70,8 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
             rows[r["condition"]][r["label"]].append(r)
     lines = ["Values are the mean over seeds ± the half-width of the 95 % t-interval (sample std, "
              "ddof = 1); one value: one seed. Test abs_rel with median scaling, 48 test images a split. "
-             "A seed marked * resumed from a checkpoint after a break: the same recipe, but the "
-             "loader's sample order restarts there.", ""]
+             "A seed marked * resumed from a checkpoint after a break; training continues exactly "
+             "(tests/test_kill_resume.py), but in the runs made so far the curve logged before the break was lost.", ""]
     for cond, by_label in rows.items():
         head = " | ".join(f"test {s}" for s in splits)
         lines += [f"#### Trained on {cond}", "",

@@ -290,6 +290,17 @@ def make_trainer(cfg: Config, run_dir: Path, progress: bool = True) -> L.Trainer
         enable_model_summary=False, default_root_dir=run_dir, deterministic=deterministic)
 
 
+def keep_earlier_metrics(logs: Path) -> Path | None:
+    """Lightning's CSV logger starts ``metrics.csv`` afresh when a run resumes: move the earlier
+    part aside (``metrics.part1.csv``, ``part2``, ...) so the whole learning curve survives."""
+    current = logs / "metrics.csv"
+    if not current.is_file():
+        return None
+    part = logs / f"metrics.part{len(list(logs.glob('metrics.part*.csv'))) + 1}.csv"
+    current.replace(part)
+    return part
+
+
 def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool = True) -> Path:
     """Train (or resume) a run in `run_dir`; returns the path of the final weights
     (`run_dir/model.safetensors`, written by rank 0).
@@ -306,6 +317,8 @@ def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool =
     apply_threads(cfg.train.threads)  # before any weight exists: init and training share it
     L.seed_everything(cfg.train.seed, workers=True, verbose=False)
     (run_dir / "config.yaml").write_text(cfg.to_yaml())
+    if resume:
+        keep_earlier_metrics(run_dir / "logs")
     module = PhysDepthModule(cfg.to_dict())
     trainer = make_trainer(cfg, run_dir, progress)
     trainer.fit(module, ckpt_path=str(last) if resume else None)

@@ -7,7 +7,7 @@ import pytest
 import yaml
 
 from physdepth.ablate import (ROWS, Budget, format_report, paired_deltas, run_ablation, select,
-                              train_command, was_resumed)
+                              learning_curve, train_command, was_resumed)
 from physdepth.errors import UserError
 
 TOY = Budget(steps=2, height=32, width=96, batch_size=2, sequences=2, frames=5, eval_images=2,
@@ -91,6 +91,17 @@ def test_train_command_carries_the_budgets_device_precision_and_resume(tmp_path)
     assert not was_resumed(tmp_path / "run")
     (tmp_path / "run" / "train.log").write_text("INFO lightning: Restored all states from the checkpoint at x\n")
     assert was_resumed(tmp_path / "run")
+
+
+def test_learning_curve_joins_the_parts_of_a_resumed_run(tmp_path) -> None:
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / "metrics.part1.csv").write_text("step,val/abs_rel,val/d_r_abs_rel\n249,0.5,0.7\n499,0.45,0.69\n")
+    (logs / "metrics.csv").write_text("step,train/loss,val/abs_rel\n499,0.1,\n499,,0.44\n749,,0.4\n")
+    curve = learning_curve(tmp_path)
+    assert [p["step"] for p in curve] == [249, 499, 749]
+    assert curve[1] == {"step": 499, "val_abs_rel": 0.44}           # the later log wins
+    assert curve[0]["val_d_r_abs_rel"] == 0.7
 
 
 def test_paired_deltas_match_rows_by_seed() -> None:

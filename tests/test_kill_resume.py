@@ -95,6 +95,13 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
     assert moved > 1e-4  # training changed the weights, so equality below means something
     worst = max(float((wa[k].float() - wb[k].float()).abs().max()) for k in wa)
     assert worst <= 1e-5, f"resumed weights differ from the uninterrupted run by up to {worst:g}"
+    # The log from before the kill is kept beside the resumed one, so the run's curve is whole.
+    import csv
+    def steps(path: Path) -> set[int]:
+        with open(path) as f:
+            return {int(row["step"]) for row in csv.DictReader(f) if row.get("step")}
+    before, after = steps(killed / "logs" / "metrics.part1.csv"), steps(killed / "logs" / "metrics.csv")
+    assert before and after and min(before) < min(after) and max(after) >= MAX_STEPS - 1
 
 
 def _weights_at_init() -> dict[str, torch.Tensor]:
