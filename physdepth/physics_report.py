@@ -111,9 +111,12 @@ def plot_curves(results: list[dict], path: str | Path,
     runs = [r for r in results if r["table"] == "physics" and r.get("curve")]
     conds = sorted({r["condition"] for r in runs}) or ["night"]
     fig, axes = plt.subplots(1, len(conds), figsize=(6 * len(conds), 4), squeeze=False)
+    # one colour a row across both panels, so a row is found by its colour in either
+    tab20 = plt.get_cmap("tab20").colors
+    palette = tab20[0::2] + tab20[1::2]           # ten distinct hues first, then their light tints
+    colours = {label: palette[i % len(palette)]
+               for i, label in enumerate(sorted({r["label"] for r in runs}))}
     for ax, cond in zip(axes[0], conds):
-        labels = sorted({r["label"] for r in runs if r["condition"] == cond})
-        colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}
         for r in runs:
             if r["condition"] != cond:
                 continue
