@@ -46,6 +46,13 @@ def _d_r(result: dict) -> float | None:
     return result.get("d_r", {}).get("test", {}).get("abs_rel")
 
 
+def _per_seed(rows: list[dict], reference: dict[int, float]) -> str:
+    """The paired differences seed by seed, e.g. `per seed: s0 −0.111, s1 −0.074`."""
+    pairs = sorted((r["seed"], r["test"]["abs_rel"] - reference[r["seed"]])
+                   for r in rows if r["seed"] in reference)
+    return "per seed: " + ", ".join(f"s{seed} {d:+.3f}" for seed, d in pairs)
+
+
 def verdict(deltas: list[float]) -> str:
     """One sentence from paired differences (row − base, lower abs_rel is better)."""
     if len(deltas) < 2:
@@ -91,7 +98,12 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
                          f"{_fmt([r['study']['score'] for r in rs if r['study'].get('n_scored', 1)])} | {delta} |")
             if not is_ref and deltas:
                 verdicts.append(f"- {label} ({'vs base (scratch)' if '(scratch)' in label else 'vs base'}): "
-                                f"{verdict(deltas)}")
+                                f"{verdict(deltas)}; {_per_seed(rs, ref)}")
+            if label == "base (scratch)" and any(r["seed"] in base for r in rs):
+                # what the day-pretrained start changes: the scratch base against base, seed by seed
+                start_deltas = [r["test"]["abs_rel"] - base[r["seed"]] for r in rs if r["seed"] in base]
+                verdicts.append(f"- base (scratch) vs base from the pretrained start: "
+                                f"{verdict(start_deltas)}; {_per_seed(rs, base)}")
         refs = ([("constant depth", constants)] + ([("dark-channel prior (no training)", dcp)] if dcp else [])
                 + ([("day-pretrained start, before self-supervision", start)] if start else []))
         for name, table in refs:

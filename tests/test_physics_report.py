@@ -42,7 +42,16 @@ def test_report_pairs_rows_with_base_by_seed_and_lists_references(tmp_path) -> N
     assert "| 0,1 |" in row and "0.500 ± " in row and "0.750 ± " in row    # test mean, d_R mean
     assert row.rstrip().endswith("-0.050 ± 0.000 |")                       # paired: −0.05, −0.05 (signed)
     assert "better than base" in text and "other table" not in text
+    assert "per seed: s0 -0.050, s1 -0.050" in text                        # the pairs themselves
     assert "| base | 0,1* |" in text                                      # the resumed seed is marked
     assert "*constant depth* | – | 0.680 | 0.690 |" in text and "0.490 | – |" in text
     png = plot_curves(results, tmp_path / "curves.png", {"night": 0.6})
     assert png.stat().st_size > 1000
+
+
+def test_scratch_rows_pair_with_the_scratch_base_and_the_start_is_measured() -> None:
+    results = [_run("base", 0, "night", 0.40), _run("base (scratch)", 0, "night", 0.52),
+               _run("PhysDepth (detached) (scratch)", 0, "night", 0.47)]
+    text = format_physics_report(results, ("night",), {"night": {"abs_rel": 0.68}})
+    assert "PhysDepth (detached) (scratch) (vs base (scratch)): one seed (-0.050)" in text
+    assert "base (scratch) vs base from the pretrained start: one seed (+0.120)" in text
