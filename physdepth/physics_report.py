@@ -98,12 +98,13 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
                          f"{_fmt([r['study']['score'] for r in rs if r['study'].get('n_scored', 1)])} | {delta} |")
             if not is_ref and deltas:
                 verdicts.append(f"- {label} ({'vs base (scratch)' if '(scratch)' in label else 'vs base'}): "
-                                f"{verdict(deltas)}; {_per_seed(rs, ref)}")
+                                f"{verdict(deltas)}" + (f"; {_per_seed(rs, ref)}" if len(deltas) > 1 else ""))
             if label == "base (scratch)" and any(r["seed"] in base for r in rs):
                 # what the day-pretrained start changes: the scratch base against base, seed by seed
                 start_deltas = [r["test"]["abs_rel"] - base[r["seed"]] for r in rs if r["seed"] in base]
                 verdicts.append(f"- base (scratch) vs base from the pretrained start: "
-                                f"{verdict(start_deltas)}; {_per_seed(rs, base)}")
+                                f"{verdict(start_deltas)}"
+                                + (f"; {_per_seed(rs, base)}" if len(start_deltas) > 1 else ""))
         refs = ([("constant depth", constants)] + ([("dark-channel prior (no training)", dcp)] if dcp else [])
                 + ([("day-pretrained start, before self-supervision", start)] if start else []))
         for name, table in refs:
