@@ -111,7 +111,33 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
             cells = " | ".join(f"{table[s]['abs_rel']:.3f}" if s in table else "–" for s in splits)
             lines.append(f"| *{name}* | – | {cells} | – | – | – |")
         lines += ["", *verdicts, ""]
+        lines += _transfer_table(cond, by_label, splits)
     return "\n".join(lines)
+
+
+def _transfer_table(cond: str, by_label: dict[str, list[dict]], splits: tuple[str, ...]) -> list[str]:
+    """Each row minus its base on the same seed, on every split: the own condition and the
+    transfer splits (a night-trained model scored in fog). Scratch rows pair with base (scratch)."""
+    bases = {name: {r["seed"]: r for r in by_label.get(name, [])} for name in ("base", "base (scratch)")}
+    out = [f"Trained on {cond}, each row minus base on the same seed, every split (95 % t-interval "
+           "of each comparison on its own, not corrected for the many comparisons):", "",
+           "| row | pairs | " + " | ".join(f"Δ {s}" for s in splits) + " |",
+           "|---|---|" + "---|" * len(splits)]
+    for label, rs in by_label.items():
+        ref = bases["base (scratch)" if "(scratch)" in label else "base"]
+        paired = [r for r in rs if r["seed"] in ref]
+        if label in bases or not paired:
+            continue
+        cells = []
+        for split in splits:
+            deltas = [_test(r, split) - _test(ref[r["seed"]], split) for r in paired
+                      if _test(r, split) is not None and _test(ref[r["seed"]], split) is not None]
+            cell = _fmt(deltas, signed=True)
+            if len(deltas) > 1 and verdict(deltas).startswith(("better", "worse")):
+                cell = f"**{cell}**"                      # the interval excludes 0
+            cells.append(cell)
+        out.append(f"| {label} | {len(paired)} | " + " | ".join(cells) + " |")
+    return out + [""] if len(out) > 4 else []
 
 
 def plot_curves(results: list[dict], path: str | Path,

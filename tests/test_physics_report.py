@@ -43,6 +43,8 @@ def test_report_pairs_rows_with_base_by_seed_and_lists_references(tmp_path) -> N
     assert row.rstrip().endswith("-0.050 ± 0.000 |")                       # paired: −0.05, −0.05 (signed)
     assert "better than base" in text and "other table" not in text
     assert "per seed: s0 -0.050, s1 -0.050" in text                        # the pairs themselves
+    # the transfer table pairs every split; the fog deltas are −0.05 too (test + 0.2 each)
+    assert "| PhysDepth (attached) | 2 | **-0.050 ± 0.000** | **-0.050 ± 0.000** |" in text
     assert "| base | 0,1* |" in text                                      # the resumed seed is marked
     assert "*constant depth* | – | 0.680 | 0.690 |" in text and "0.490 | – |" in text
     png = plot_curves(results, tmp_path / "curves.png", {"night": 0.6})
