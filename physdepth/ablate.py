@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError
+from .reproducibility import git_state
 
 PHYSDEPTH = ["model.use_ppm=true", "loss.rca=1.0"]
 BASE = ["model.use_ppm=false", "loss.rca=0"]
@@ -277,7 +278,9 @@ def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: 
               "seed": seed, "overrides": list(row.overrides), "scratch": row.scratch,
               "pretrained": bool(start_overrides(row, budget)), "train_seconds": round(train_s, 1),
               **score_run(run_dir, data_root, budget, transfer),
-              "curve": learning_curve(run_dir), "resumed": was_resumed(run_dir)}
+              "curve": learning_curve(run_dir), "resumed": was_resumed(run_dir),
+              # the code that scored it (and, unless resumed across a change, trained it)
+              "code": git_state()}
     from .io import write_json_atomic
     write_json_atomic(result_path, result)
     if record is not None:

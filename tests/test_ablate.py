@@ -47,6 +47,8 @@ def test_run_ablation_trains_scores_resumes_and_reports(tmp_path, monkeypatch) -
         assert set(res) >= {"val", "test", "study", "train_seconds"}
         assert 0 < res["test"]["abs_rel"] < 10 and -1 <= res["study"]["score"] <= 1
         assert res["resumed"] is False                    # trained in one go
+        # the code version: this checkout's commit (None only outside a git checkout)
+        assert res["code"] is None or len(res["code"]["commit"]) == 40
     saved = json.loads((tmp_path / "ablation.json").read_text())
     assert saved["constant"]["night"]["abs_rel"] > 0
     # Every row trains the budget's preset (tiny), whatever `physdepth train` defaults to.
