@@ -46,6 +46,11 @@ def _d_r(result: dict) -> float | None:
     return result.get("d_r", {}).get("test", {}).get("abs_rel")
 
 
+def _commit(result: dict) -> str | None:
+    """The commit that scored a record (None for records older than the field, or no git)."""
+    return (result.get("code") or {}).get("commit")
+
+
 def _per_seed(rows: list[dict], reference: dict[int, float]) -> str:
     """The paired differences seed by seed, e.g. `per seed: s0 −0.111, s1 −0.074`."""
     pairs = sorted((r["seed"], r["test"]["abs_rel"] - reference[r["seed"]])
@@ -78,7 +83,9 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
     lines = ["Values are the mean over seeds ± the half-width of the 95 % t-interval (sample std, "
              "ddof = 1); one value: one seed. Test abs_rel with median scaling, 48 test images a split. "
              "A seed marked * resumed from a checkpoint after a break; training continues exactly "
-             "(tests/test_kill_resume.py), but in the runs made so far the curve logged before the break was lost.", ""]
+             "(tests/test_kill_resume.py), but in the runs made so far the curve logged before the break was lost. "
+             "A Δ marked † pairs runs scored by different code versions (or one with no recorded version): "
+             "not a like-for-like pair.", ""]
     for cond, by_label in rows.items():
         head = " | ".join(f"test {s}" for s in splits)
         lines += [f"#### Trained on {cond}", "",
@@ -86,12 +93,17 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
                   "|---|---|" + "---|" * len(splits) + "---|---|---|"]
         base = {r["seed"]: r["test"]["abs_rel"] for r in by_label.get("base", [])}
         scratch_base = {r["seed"]: r["test"]["abs_rel"] for r in by_label.get("base (scratch)", [])}
+        base_code = {name: {r["seed"]: _commit(r) for r in by_label.get(name, [])}
+                     for name in ("base", "base (scratch)")}
         verdicts = []
         for label, rs in by_label.items():
             ref = scratch_base if "(scratch)" in label else base
+            ref_code = base_code["base (scratch)" if "(scratch)" in label else "base"]
             deltas = [r["test"]["abs_rel"] - ref[r["seed"]] for r in rs if r["seed"] in ref]
             is_ref = label in ("base", "base (scratch)")
             delta = "reference" if is_ref else (_fmt(deltas, signed=True) if deltas else "–")
+            if any(r["seed"] in ref and _commit(r) != ref_code[r["seed"]] for r in rs) and not is_ref:
+                delta += " †"                 # a pair trained by two code versions: not like for like
             cells = " | ".join(_fmt([_test(r, s) for r in rs]) for s in splits)
             lines.append(f"| {label} | {','.join(str(r['seed']) + ('*' if r.get('resumed') else '') for r in sorted(rs, key=lambda r: r['seed']))} | "
                          f"{cells} | {_fmt([_d_r(r) for r in rs])} | "

@@ -57,3 +57,14 @@ def test_scratch_rows_pair_with_the_scratch_base_and_the_start_is_measured() -> 
     text = format_physics_report(results, ("night",), {"night": {"abs_rel": 0.68}})
     assert "PhysDepth (detached) (scratch) (vs base (scratch)): one seed (-0.050)" in text
     assert "base (scratch) vs base from the pretrained start: one seed (+0.120)" in text
+
+
+def test_a_pair_across_code_versions_is_marked() -> None:
+    same = {"code": {"commit": "a" * 40, "dirty": False}}
+    results = [{**_run("base", 0, "night", 0.40), **same}, {**_run("PhysDepth (detached)", 0, "night", 0.35), **same},
+               _run("base", 1, "night", 0.40), {**_run("PhysDepth mu fixed (detached)", 1, "night", 0.30), **same}]
+    rows: dict[str, str] = {}
+    for line in format_physics_report(results, ("night",), {"night": {"abs_rel": 0.68}}).splitlines():
+        rows.setdefault(line.split(" | ")[0], line)                 # the main table's row, first
+    assert rows["| PhysDepth (detached)"].rstrip().endswith("| -0.050 |")          # one code: a pair
+    assert rows["| PhysDepth mu fixed (detached)"].rstrip().endswith("| -0.100 † |")  # base has no version
