@@ -46,6 +46,16 @@ def _d_r(result: dict) -> float | None:
     return result.get("d_r", {}).get("test", {}).get("abs_rel")
 
 
+def _reference(label: str) -> str:
+    """The row a row is paired with: scratch rows with the scratch base, the others with base."""
+    return "base (scratch)" if "(scratch)" in label else "base"
+
+
+def _bases(by_label: dict[str, list[dict]]) -> dict[str, dict[int, dict]]:
+    """The two reference rows' records by seed: {"base": {seed: record}, "base (scratch)": ...}."""
+    return {name: {r["seed"]: r for r in by_label.get(name, [])} for name in ("base", "base (scratch)")}
+
+
 def _commit(result: dict) -> str | None:
     """The commit that scored a record (None for records older than the field, or no git)."""
     return (result.get("code") or {}).get("commit")
@@ -91,18 +101,16 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
         lines += [f"#### Trained on {cond}", "",
                   f"| row | seeds | {head} | d_R test ({cond}) | Cov | Δ vs base ({cond}, same seed) |",
                   "|---|---|" + "---|" * len(splits) + "---|---|---|"]
-        base = {r["seed"]: r["test"]["abs_rel"] for r in by_label.get("base", [])}
-        scratch_base = {r["seed"]: r["test"]["abs_rel"] for r in by_label.get("base (scratch)", [])}
-        base_code = {name: {r["seed"]: _commit(r) for r in by_label.get(name, [])}
-                     for name in ("base", "base (scratch)")}
+        bases = _bases(by_label)
+        base = {seed: r["test"]["abs_rel"] for seed, r in bases["base"].items()}
         verdicts = []
         for label, rs in by_label.items():
-            ref = scratch_base if "(scratch)" in label else base
-            ref_code = base_code["base (scratch)" if "(scratch)" in label else "base"]
+            ref_rows = bases[_reference(label)]
+            ref = {seed: r["test"]["abs_rel"] for seed, r in ref_rows.items()}
             deltas = [r["test"]["abs_rel"] - ref[r["seed"]] for r in rs if r["seed"] in ref]
-            is_ref = label in ("base", "base (scratch)")
+            is_ref = label in bases
             delta = "reference" if is_ref else (_fmt(deltas, signed=True) if deltas else "–")
-            if any(r["seed"] in ref and _commit(r) != ref_code[r["seed"]] for r in rs) and not is_ref:
+            if any(r["seed"] in ref and _commit(r) != _commit(ref_rows[r["seed"]]) for r in rs) and not is_ref:
                 delta += " †"                 # a pair trained by two code versions: not like for like
             cells = " | ".join(_fmt([_test(r, s) for r in rs]) for s in splits)
             lines.append(f"| {label} | {','.join(str(r['seed']) + ('*' if r.get('resumed') else '') for r in sorted(rs, key=lambda r: r['seed']))} | "
@@ -130,13 +138,13 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
 def _transfer_table(cond: str, by_label: dict[str, list[dict]], splits: tuple[str, ...]) -> list[str]:
     """Each row minus its base on the same seed, on every split: the own condition and the
     transfer splits (a night-trained model scored in fog). Scratch rows pair with base (scratch)."""
-    bases = {name: {r["seed"]: r for r in by_label.get(name, [])} for name in ("base", "base (scratch)")}
+    bases = _bases(by_label)
     out = [f"Trained on {cond}, each row minus base on the same seed, every split (95 % t-interval "
            "of each comparison on its own, not corrected for the many comparisons):", "",
            "| row | pairs | " + " | ".join(f"Δ {s}" for s in splits) + " |",
            "|---|---|" + "---|" * len(splits)]
     for label, rs in by_label.items():
-        ref = bases["base (scratch)" if "(scratch)" in label else "base"]
+        ref = bases[_reference(label)]
         paired = [r for r in rs if r["seed"] in ref]
         if label in bases or not paired:
             continue
