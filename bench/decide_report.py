@@ -1,7 +1,7 @@
 """Report of the experiment that decides (issue 14): tables, verdicts and learning curves from
 the per-run records in bench/results/decide/ (written by `physdepth ablate --record`).
 
-    python bench/decide_report.py [--data runs/decide] [--out BENCH_SECTION.md]
+    python bench/decide_report.py [--data runs/decide] [--out BENCH_SECTION.md] [--splice BENCHMARKS.md]
 
 Writes bench/results/decide_summary.json (records + references) and docs/decide_curves.png and
 prints the markdown tables. The constant-depth and dark-channel references are computed on the
@@ -18,6 +18,18 @@ from physdepth.io import write_json_atomic
 from physdepth.physics_report import format_physics_report, plot_curves
 
 ROOT = Path(__file__).resolve().parent
+# The generated tables sit in BENCHMARKS.md between these two lines (the first is the report's own).
+SECTION_START = "Values are the mean over seeds"
+SECTION_END = "![val abs_rel during training"
+
+
+def splice(document: Path, report: str) -> None:
+    """Replace the generated part of `document` (SECTION_START up to SECTION_END) with `report`."""
+    text = document.read_text()
+    start, end = text.find(SECTION_START), text.find(SECTION_END)
+    if start < 0 or end < start or not report.startswith(SECTION_START):
+        raise SystemExit(f"{document}: no generated section ({SECTION_START!r} … {SECTION_END!r}) to replace")
+    document.write_text(text[:start] + report.rstrip("\n") + "\n\n" + text[end:])
 
 
 def main() -> None:
@@ -25,6 +37,7 @@ def main() -> None:
     ap.add_argument("--records", default=str(ROOT / "results" / "decide"))
     ap.add_argument("--data", default="runs/decide", help="ablation output folder holding data/")
     ap.add_argument("--out", help="also write the markdown here")
+    ap.add_argument("--splice", type=Path, help="replace the generated tables in this markdown file")
     args = ap.parse_args()
     results = [json.loads(p.read_text()) for p in sorted(Path(args.records).glob("*.json"))]
     budget = Budget()
@@ -46,6 +59,8 @@ def main() -> None:
     print(report)
     if args.out:
         Path(args.out).write_text(report)
+    if args.splice:
+        splice(args.splice, report)
 
 
 if __name__ == "__main__":
