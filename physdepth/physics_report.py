@@ -68,16 +68,16 @@ def _per_seed(rows: list[dict], reference: dict[int, float]) -> str:
     return "per seed: " + ", ".join(f"s{seed} {d:+.3f}" for seed, d in pairs)
 
 
-def verdict(deltas: list[float]) -> str:
-    """One sentence from paired differences (row − base, lower abs_rel is better)."""
+def verdict(deltas: list[float], against: str = "base") -> str:
+    """One sentence from paired differences (row − `against`, lower abs_rel is better)."""
     if len(deltas) < 2:
         return f"one seed ({deltas[0]:+.3f}): no verdict" if deltas else "no paired seed"
     mean, half = mean_ci(deltas)
     if mean + half < 0:
-        return f"better than base: {mean:+.3f} ± {half:.3f} (interval below 0)"
+        return f"better than {against}: {mean:+.3f} ± {half:.3f} (interval below 0)"
     if mean - half > 0:
-        return f"worse than base: {mean:+.3f} ± {half:.3f} (interval above 0)"
-    return f"not distinguishable from base: {mean:+.3f} ± {half:.3f} (interval spans 0)"
+        return f"worse than {against}: {mean:+.3f} ± {half:.3f} (interval above 0)"
+    return f"not distinguishable from {against}: {mean:+.3f} ± {half:.3f} (interval spans 0)"
 
 
 def format_physics_report(results: list[dict], splits: tuple[str, ...],
@@ -117,13 +117,13 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
                          f"{cells} | {_fmt([_d_r(r) for r in rs])} | "
                          f"{_fmt([r['study']['score'] for r in rs if r['study'].get('n_scored', 1)])} | {delta} |")
             if not is_ref and deltas:
-                verdicts.append(f"- {label} ({'vs base (scratch)' if '(scratch)' in label else 'vs base'}): "
-                                f"{verdict(deltas)}" + (f"; {_per_seed(rs, ref)}" if len(deltas) > 1 else ""))
+                against = _reference(label)
+                verdicts.append(f"- {label} (vs {against}): {verdict(deltas, against)}" + (f"; {_per_seed(rs, ref)}" if len(deltas) > 1 else ""))
             if label == "base (scratch)" and any(r["seed"] in base for r in rs):
                 # what the day-pretrained start changes: the scratch base against base, seed by seed
                 start_deltas = [r["test"]["abs_rel"] - base[r["seed"]] for r in rs if r["seed"] in base]
                 verdicts.append(f"- base (scratch) vs base from the pretrained start: "
-                                f"{verdict(start_deltas)}"
+                                f"{verdict(start_deltas, 'the started base')}"
                                 + (f"; {_per_seed(rs, base)}" if len(start_deltas) > 1 else ""))
         refs = ([("constant depth", constants)] + ([("dark-channel prior (no training)", dcp)] if dcp else [])
                 + ([("day-pretrained start, before self-supervision", start)] if start else []))

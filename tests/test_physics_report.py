@@ -29,6 +29,7 @@ def test_verdict_reads_the_interval() -> None:
     assert verdict([0.05, 0.06, 0.04]).startswith("worse than base")
     assert verdict([-0.05, 0.06, 0.0]).startswith("not distinguishable")
     assert "no verdict" in verdict([-0.05])
+    assert verdict([-0.05, -0.06, -0.04], "base (scratch)").startswith("better than base (scratch):")
 
 
 def test_report_pairs_rows_with_base_by_seed_and_lists_references(tmp_path) -> None:
