@@ -437,6 +437,33 @@ def test_folding_a_reparameterisable_encoder_keeps_the_depth(tmp_path) -> None:
     assert fold_reparameterizable(resnet) is resnet
 
 
+def test_a_layer_holding_a_module_named_fuse_is_not_folded(tmp_path) -> None:
+    """The wide f(R) head keeps a sub-module called `fuse`; folding must not call it (it did:
+    `physdepth.load` of the old-default rows failed), while the RepViT blocks beside it fold."""
+    import physdepth
+    from physdepth.checkpoint import save_weights
+    from physdepth.config import Config
+    from physdepth.models.reparam import fold_reparameterizable, has_reparameterizable
+    torch.manual_seed(0)
+    wide = create_model("tiny", fr_head="wide", mu_mode="pixel", lambda_mode="pixel").eval()
+    assert any(isinstance(getattr(m, "fuse", None), torch.nn.Module) for m in wide.modules())
+    assert not has_reparameterizable(wide)
+    x = _images(1, 64, 96)
+    cfg = Config()
+    cfg.model = wide.cfg
+    save_weights(wide, cfg, tmp_path / "model.safetensors")
+    with torch.no_grad():
+        torch.testing.assert_close(physdepth.load(tmp_path / "model.safetensors").model(x).depth,
+                                   wide(x).depth)
+    both = create_model("tiny", encoder="repvit_m0_9", fr_head="wide").eval()
+    with torch.no_grad():
+        before = both(x).depth
+        n_before = sum(p.numel() for p in both.parameters())
+        folded = fold_reparameterizable(both)
+        torch.testing.assert_close(folded(x).depth, before, rtol=1e-4, atol=1e-6)
+    assert sum(p.numel() for p in folded.parameters()) < n_before
+
+
 def test_lite_preset_is_the_lean_combination_and_presets_do_not_leak() -> None:
     """`lite` = MobileNetV4-small base + depthwise decoder + half-size PPM; applying another
     preset afterwards restores that preset's own decoder and PPM resolution."""
