@@ -28,7 +28,7 @@ import torch
 
 from common import RESULTS, machine, write_results
 
-from physdepth.ablate import Budget, format_report, run_ablation, select
+from physdepth.ablate import Budget, RunsFailed, format_report, run_ablation, select
 from physdepth.io import write_json_atomic
 
 DEFAULT_ROWS = ("night:physics:base,night:physics:PhysDepth (detached),"
@@ -65,7 +65,10 @@ def main() -> None:
     print(f"machine: {machine()}  card: {card}; {len(rows)} rows, {budget.steps} steps at "
           f"{budget.width}x{budget.height}, {jobs} at a time", flush=True)
     start = time.perf_counter()
-    results = run_ablation(args.out, rows, budget, jobs=jobs, threads=threads)
+    try:
+        results, failed = run_ablation(args.out, rows, budget, jobs=jobs, threads=threads), None
+    except RunsFailed as err:          # keep what finished; name what did not at the end
+        results, failed = err.results, err
     wall = time.perf_counter() - start
     saved = json.loads((Path(args.out) / "ablation.json").read_text())
     report = format_report(results, budget, saved["constant"])
@@ -80,6 +83,8 @@ def main() -> None:
         write_json_atomic(Path(args.results) / "gpu_decide.json", summary)
         (Path(args.results) / "report.md").write_text(report)
         print(f"wrote {Path(args.results) / 'gpu_decide.json'} in {wall:.0f} s")
+    if failed is not None:
+        raise SystemExit(f"gpu_decide.py: {failed}")
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import time
+import traceback
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -396,18 +397,41 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
         row, seed = task
         t = time.time()
         root = roots if row.table == "physics" else roots[row.condition]
-        res = run_row(row, seed, root, _row_dir(out, row, seed), budget, threads)
+        run_dir = _row_dir(out, row, seed)
+        try:
+            res = run_row(row, seed, root, run_dir, budget, threads)
+        except Exception as err:           # one broken row must not hide the others' results
+            run_dir.mkdir(parents=True, exist_ok=True)
+            (run_dir / "error.log").write_text(traceback.format_exc())
+            failure = {"row": row.key, "seed": seed, "error": f"{type(err).__name__}: {err}",
+                       "log": str(run_dir / "error.log")}
+            print(f"  FAILED {row.key} seed {seed}: {failure['error']} (traceback: {failure['log']})",
+                  flush=True)
+            return failure
         print(f"  done {row.key} seed {seed}: test abs_rel {res['test']['abs_rel']:.4f} "
               f"({time.time() - t:.0f} s)", flush=True)
         return res
     with ThreadPoolExecutor(max_workers=jobs) as pool:
-        results = list(pool.map(one, tasks))
+        outcomes = list(pool.map(one, tasks))
+    results = [r for r in outcomes if "error" not in r]
+    failures = [r for r in outcomes if "error" in r]
     from .io import write_json_atomic
     constants = {c: constant_reference(root, budget) for c, root in roots.items()}
     dcp = {c: dcp_reference(root, budget) for c, root in roots.items()}
     write_json_atomic(out / "ablation.json", {"budget": budget.__dict__, "constant": constants,
-                                              "dcp": dcp, "results": results})
+                                              "dcp": dcp, "results": results, "failed": failures})
+    if failures:
+        raise RunsFailed(failures, results, len(tasks))
     return results
+
+
+class RunsFailed(RuntimeError):
+    """Some runs of an ablation failed; the others finished and are in ``results``."""
+
+    def __init__(self, failures: list[dict], results: list[dict], total: int) -> None:
+        self.failures, self.results = failures, results
+        super().__init__(f"{len(failures)} of {total} runs failed: " + "; ".join(
+            f"{f['row']} seed {f['seed']} ({f['error']}; traceback in {f['log']})" for f in failures))
 
 
 TABLE_TITLES = {

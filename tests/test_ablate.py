@@ -152,3 +152,39 @@ def test_ablate_command_two_rows_through_the_cli(tmp_path, monkeypatch, capsys) 
         main(["ablate", "--steps", "one"])
     assert main(["ablate", "--out", str(out), "--seeds", "x"]) == 2  # one-line refusal
     assert "--seeds 'x'" in capsys.readouterr().err
+
+
+def test_a_failing_run_is_named_and_the_others_are_kept(tmp_path, monkeypatch, capsys) -> None:
+    """A run that raises (here: scoring a model that does not load) does not take the batch down:
+    the other runs finish and are reported, the failure gets one line naming the row, seed and
+    the file holding its traceback, and the command exits 1."""
+    import functools
+
+    import physdepth.ablate as ablate
+    from physdepth.cli import main
+
+    metrics = {"abs_rel": 0.3, "sq_rel": 1.0, "rmse": 5.0, "rmse_log": 0.4, "a1": 0.5, "a2": 0.8, "a3": 0.9}
+
+    def fake_run_row(row, seed, data_root, run_dir, budget, threads):
+        if row.label == "base":
+            raise TypeError("Sequential.forward() missing 1 required positional argument")
+        return {"row": row.key, "table": row.table, "label": row.label, "condition": row.condition,
+                "seed": seed, "val": metrics, "test": metrics, "train_seconds": 1.0,
+                "study": {"score": 0.5}}
+
+    monkeypatch.setattr(ablate, "run_row", fake_run_row)
+    monkeypatch.setattr(ablate, "Budget", functools.partial(
+        ablate.Budget, batch_size=2, sequences=2, frames=5, eval_images=2, study_images=2))
+    out = tmp_path / "abl"
+    rows = "night:main:base,night:blds:Model B (augment-only)"
+    assert main(["ablate", "--out", str(out), "--rows", rows, "--seeds", "0", "--steps", "1",
+                 "--height", "32", "--width", "96"]) == 1
+    captured = capsys.readouterr()
+    assert "| Model B (augment-only) | 1 |" in captured.out            # the finished run is reported
+    errors = [ln for ln in captured.err.splitlines() if ln.startswith("physdepth ablate: error:")]
+    assert len(errors) == 1 and "1 of 2 runs failed: night:main:base seed 0 (TypeError" in errors[0]
+    log = next((out / "runs").glob("night-main-base-s0/error.log"))
+    assert "Traceback" in log.read_text() and str(log) in errors[0]
+    saved = json.loads((out / "ablation.json").read_text())
+    assert [r["row"] for r in saved["results"]] == ["night:blds:Model B (augment-only)"]
+    assert [f["row"] for f in saved["failed"]] == ["night:main:base"]

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from ..errors import UserError
@@ -55,7 +56,12 @@ def run(args: argparse.Namespace) -> int:
                     repeat_tables=tuple(args.repeat.split(",")), pretrained=args.pretrained,
                     val_every=args.val_every, record=args.record, accelerator=args.accelerator,
                     precision=args.precision, workers=args.workers)
-    results = run_ablation(args.out, select(args.rows), budget, jobs=args.jobs, threads=args.threads)
+    from ..ablate import RunsFailed
+    try:
+        results, failed = run_ablation(args.out, select(args.rows), budget, jobs=args.jobs,
+                                       threads=args.threads), None
+    except RunsFailed as err:          # report what finished, then name what did not
+        results, failed = err.results, err
     import json
     constants = json.loads((Path(args.out) / "ablation.json").read_text())["constant"]
     report = format_report(results, budget, constants)
@@ -63,4 +69,7 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         with atomic_open(Path(args.report)) as f:
             f.write(report)
+    if failed is not None:
+        print(f"physdepth ablate: error: {failed}", file=sys.stderr)
+        return 1
     return 0
