@@ -17,6 +17,8 @@ import argparse
 import json
 from pathlib import Path
 
+from physdepth.io import write_json_atomic
+
 ROOT = Path(__file__).resolve().parent / "results"
 
 
@@ -58,7 +60,7 @@ def main() -> None:
     print("| trained on | depth test abs_rel | d_R val abs_rel | d_R test abs_rel | val prefers |")
     print("|---|---|---|---|---|")
     print("\n".join(rows))
-    (ROOT / "mu_decision.json").write_text(json.dumps({"seed": args.seed, "conditions": summary}, indent=2) + "\n")
+    write_json_atomic(ROOT / "mu_decision.json", {"seed": args.seed, "conditions": summary})
 
 
 if __name__ == "__main__":
