@@ -17,6 +17,7 @@ from .config import Config, config_from_dict
 from .data.registry import build_dataset
 from .data.sampler import ResumableSampler
 from .errors import UserError
+from .signals import keep_fatal_signal_handlers
 from .losses.objective import compute_losses, loss_config_at
 from .build import build_model
 
@@ -321,7 +322,8 @@ def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool =
         keep_earlier_metrics(run_dir / "logs")
     module = PhysDepthModule(cfg.to_dict())
     trainer = make_trainer(cfg, run_dir, progress)
-    trainer.fit(module, ckpt_path=str(last) if resume else None)
+    with keep_fatal_signal_handlers():  # Lightning's teardown would reset faulthandler's
+        trainer.fit(module, ckpt_path=str(last) if resume else None)
     out = run_dir / "model.safetensors"
     if trainer.is_global_zero:
         save_weights(module.model, cfg, out, extra={"global_step": str(trainer.global_step),

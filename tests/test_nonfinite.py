@@ -9,6 +9,7 @@ import torch
 import physdepth.train as train_mod
 from physdepth.cli import main
 from physdepth.config import Config, apply_overrides
+from physdepth.signals import keep_fatal_signal_handlers
 
 SMALL = ["data.height=64", "data.width=128", "data.batch_size=1", "data.num_workers=0",
          "data.train_samples=8", "data.val_samples=1", "train.checkpoint_every=100", "train.log_every=1"]
@@ -60,7 +61,8 @@ def test_fit_skips_nonfinite_steps_without_touching_the_weights(tmp_path, monkey
     module = train_mod.PhysDepthModule(cfg.to_dict())
     trainer = train_mod.make_trainer(cfg, tmp_path, progress=False)
     trainer.callbacks.append(cb)
-    trainer.fit(module)
+    with keep_fatal_signal_handlers():   # as physdepth.train.fit does (tests/test_signals.py)
+        trainer.fit(module)
     # A skipped batch still counts as a step (Lightning calls the optimizer, whose gradients
     # were cleared, so Adam moves nothing).
     assert calls == [False, True, True, False, False] and trainer.global_step == 5
