@@ -1,8 +1,125 @@
-"""Shared test fixtures."""
+"""Shared test fixtures, and the guards that make a crash or a leak name its test.
+
+- Each pytest process (xdist worker) writes ``tests-<worker>-<pid>.log`` under ``PHYSDEPTH_TEST_LOGS``
+  (default ``.test-logs/`` in the repository): a START line before each test, an END line with
+  its outcome and duration after it, and, if the process dies on SIGSEGV & co., faulthandler's
+  traceback of every thread. The last START without an END names the test that crashed;
+  ``.ci/run`` prints these files when the run fails.
+- faulthandler is re-armed on that file before every test, so a library that resets the fatal
+  signal handlers cannot silence it; a test that leaves them changed fails in teardown.
+- Under CI=true a skipped test fails the run (nothing may vanish from a green CI).
+- torch's intra-op thread count is restored after every module, so no module's thread count
+  depends on which modules ran before it.
+"""
 from __future__ import annotations
+
+import faulthandler
+import os
+import time
+from pathlib import Path
 
 import pytest
 import torch
+
+from physdepth.signals import handler_addresses
+
+_LOG = {"file": None}
+_SIGNALS = {"before": None}
+
+
+def _worker() -> str:
+    return os.environ.get("PYTEST_XDIST_WORKER", "main")
+
+
+def _log(line: str) -> None:
+    if _LOG["file"] is not None:
+        _LOG["file"].write(f"{time.strftime('%H:%M:%S')} {line}\n")
+        _LOG["file"].flush()
+
+
+def _arm_faulthandler() -> None:
+    """faulthandler.enable() alone does not reinstall handlers something else replaced (it
+    returns early while its own flag says enabled): disable, then enable."""
+    faulthandler.disable()
+    faulthandler.enable(file=_LOG["file"], all_threads=True)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    root = Path(os.environ.get("PHYSDEPTH_TEST_LOGS") or Path(config.rootpath) / ".test-logs")
+    root.mkdir(parents=True, exist_ok=True)
+    # Named by process too: two suites run at once in one checkout must not share a file.
+    _LOG["file"] = open(root / f"tests-{_worker()}-{os.getpid()}.log", "w", buffering=1)  # noqa: SIM115
+    _log(f"pid {os.getpid()} torch {torch.__version__} threads {torch.get_num_threads()}")
+    _arm_faulthandler()
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """`-n auto`: one worker per core, at most 4 (each worker holds torch, ORT and OpenVINO)."""
+    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                      else os.cpu_count() or 1))
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_logstart(nodeid: str, location) -> None:
+    _log(f"START {nodeid}")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    # Re-armed every test: cheap, and whatever an earlier test's libraries did to the handlers,
+    # a crash in this one prints its traceback.
+    _arm_faulthandler()
+    _SIGNALS["before"] = handler_addresses()
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_runtest_teardown(item: pytest.Item, nextitem) -> None:
+    before, _SIGNALS["before"] = _SIGNALS["before"], None
+    if before is not None and handler_addresses() != before:
+        _arm_faulthandler()
+        raise AssertionError(f"{item.nodeid} changed the fatal-signal handlers (SIGSEGV & co.): "
+                             "faulthandler would stay silent on a later crash")
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    if report.when == "call" or report.outcome != "passed":
+        _log(f"END {report.nodeid} {report.when} {report.outcome} {report.duration:.2f}s")
+
+
+def _in_ci() -> bool:
+    return os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
+def _fail_skip_in_ci(report) -> None:
+    """Under CI=true a skip is a failure: the browser test without chromium or the OpenVINO
+    parity test without OpenVINO would otherwise vanish from a green run."""
+    if _in_ci() and report.skipped and not getattr(report, "wasxfail", None):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.outcome = "failed"
+        report.longrepr = f"skipped under CI=true, which must run every test: {reason}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call):
+    outcome = yield
+    _fail_skip_in_ci(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _fail_skip_in_ci(outcome.get_result())
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _restore_torch_threads():
+    """Whatever a module's tests or trainings set (``train.threads``, set_num_threads), the
+    next module starts with the thread count this one started with."""
+    before = torch.get_num_threads()
+    yield
+    if torch.get_num_threads() != before:
+        torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
