@@ -1,9 +1,14 @@
-"""A training run is a pure function of its seed at a fixed thread count, and metrics.json says
-what it was determined by.
+"""A training run is a pure function of its seed at a fixed thread count, survives kill -9, and
+metrics.json says what it was determined by.
 
-Three 3-step trainings of the default model at 32x64 on one thread: A (through the CLI, with the
-test evaluation), B (same seed, a DataLoader worker and validation every step instead of once:
-neither may change a single bit) and C (another seed, which must change the weights).
+All runs are `python -m physdepth train` processes on one thread, as a user runs them (a run's
+numbers must not depend on what earlier tests left in this process), sharing one reference:
+- clean: seed 3, uninterrupted, with the test evaluation that writes metrics.json;
+- killed: the same, SIGKILLed once a checkpoint at step >= 4 exists, then --resume'd to the end:
+  it must reach the same step and the same weights (data order is a pure function of (seed,
+  step); the optimizer and RNG state come from the checkpoint);
+- same seed, a DataLoader worker and validation after every step: not a bit may change;
+- another seed: the weights must change.
 """
 from __future__ import annotations
 
@@ -11,50 +16,94 @@ import csv
 import json
 import os
 import platform
-import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import torch
 import yaml
+from safetensors import safe_open
 from safetensors.torch import load_file
 
 from physdepth.cli import main
 
-# No one_thread fixture: the trainings run in their own processes on one thread, and changing
-# this process's thread pool after earlier tests forked DataLoader workers crashed the suite.
-
-STEPS = 3
-TINY = ["train.max_steps=3", "data.height=32", "data.width=64", "data.batch_size=1",
-        "data.train_samples=4", "data.val_samples=1", "data.test_samples=1",
-        "train.checkpoint_every=1000", "train.log_every=1", "train.accelerator=cpu", "train.threads=1",
-        "train.predictions_to_write=0"]
+MAX_STEPS = 8
+ARGS = ["--max-steps", str(MAX_STEPS), "--height", "32", "--width", "64", "--batch-size", "2",
+        "--seed", "3", "--data", "synth:night", "--no-progress", "--accelerator", "cpu",
+        "data.num_workers=0", "train.checkpoint_every=2", "data.train_samples=8", "data.val_samples=2",
+        "data.test_samples=2", "train.log_every=1", "train.threads=1", "train.predictions_to_write=0"]
 
 
-def _train(out: Path, *args: str) -> Path:
-    """`physdepth train` in a fresh process, as a user runs it: a run's numbers must not depend
-    on what an earlier test left in this process (torch's thread pools, global flags). Returns
-    the run folder's model.safetensors."""
-    shutil.rmtree(out, ignore_errors=True)
-    proc = subprocess.run([sys.executable, "-m", "physdepth", "train", "--out", str(out),
-                           "--no-progress", *args, *TINY], capture_output=True, text=True,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    return out / "model.safetensors"
+def _start(out: Path, *extra: str) -> subprocess.Popen:
+    # One thread each: the runs share the CPU fairly and use the same reduction order.
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+    flags = [a for a in extra if a.startswith("--")]
+    overrides = [a for a in extra if not a.startswith("--")]   # key=value, after every flag
+    return subprocess.Popen([sys.executable, "-m", "physdepth", "train", "--out", str(out), *flags,
+                             *ARGS, *overrides],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, text=True)
+
+
+def _finish(proc: subprocess.Popen) -> None:
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out[-3000:]
+
+
+def _step_of(path: Path) -> int:
+    """global_step of a checkpoint; also proves the file is complete (weights_only load)."""
+    return int(torch.load(path, map_location="cpu", weights_only=True)["global_step"])
+
+
+def _wait_for_checkpoint(proc: subprocess.Popen, ckpts: Path, min_step: int, timeout: float) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"training ended before the kill (rc {proc.returncode}):\n{proc.stdout.read()}")
+        for p in ckpts.glob("step*.ckpt"):  # Lightning renames complete files into place
+            step = int(p.stem.removeprefix("step"))
+            if step >= min_step:
+                return step
+        time.sleep(0.05)
+    pytest.fail(f"no checkpoint at step >= {min_step} within {timeout} s")
 
 
 @pytest.fixture(scope="module")
-def run_a(tmp_path_factory) -> Path:
-    """Seed 0 through `physdepth train`, with the test evaluation that writes metrics.json."""
-    out = tmp_path_factory.mktemp("repro") / "a"
-    _train(out, "--seed", "0", "data.num_workers=0", "train.val_every=3")
-    return out
+def runs(tmp_path_factory) -> dict:
+    """Every run of the module, two processes at a time: (clean, killed), resume, (B, C)."""
+    tmp = tmp_path_factory.mktemp("determinism")
+    clean, killed, same, other = (tmp / n for n in ("clean", "killed", "same", "other"))
+    a, b = _start(killed, "--no-eval"), _start(clean)
+    procs = [a, b]
+    try:
+        seen = _wait_for_checkpoint(a, killed / "checkpoints", 4, timeout=180)
+        a.send_signal(signal.SIGKILL)
+        a.wait(timeout=30)
+        after_kill = {"returncode": a.returncode, "seen": seen,
+                      "files": {p.name: _step_of(p) for p in (killed / "checkpoints").iterdir()
+                                if p.suffix == ".ckpt"},
+                      "stray": [p.name for p in (killed / "checkpoints").iterdir() if p.suffix != ".ckpt"],
+                      "weights": (killed / "model.safetensors").exists()}
+        resumed = _start(killed, "--no-eval", "--resume")
+        procs.append(resumed)
+        _finish(resumed)
+        _finish(b)
+        c, d = (_start(same, "--no-eval", "data.num_workers=1", "train.val_every=1"),
+                _start(other, "--no-eval", "train.seed=4"))
+        procs += [c, d]
+        _finish(c)
+        _finish(d)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    return {"clean": clean, "killed": killed, "same": same, "other": other, "after_kill": after_kill}
 
 
-def _fit(out: Path, *overrides: str) -> Path:
-    return _train(out, "--no-eval", *overrides)
+def _weights(run: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(run / "model.safetensors"))
 
 
 def _losses(run: Path) -> list[tuple[int, str]]:
@@ -63,19 +112,112 @@ def _losses(run: Path) -> list[tuple[int, str]]:
         return [(int(r["step"]), r["train/loss"]) for r in csv.DictReader(f) if r.get("train/loss")]
 
 
-def test_metrics_json_records_what_determines_the_run(run_a):
-    metrics = json.loads((run_a / "metrics.json").read_text())
-    assert metrics["count"] == 1 and 0 < metrics["mean"]["abs_rel"] < 10   # the test metrics
-    assert {"mean", "ratio_stats", "protocol", "per_image"} <= metrics.keys()
+def _weights_at_init() -> dict[str, torch.Tensor]:
+    """The seeded initial weights every seed-3 run started from."""
+    import argparse
+
+    import lightning as L
+
+    from physdepth.build import build_model
+    from physdepth.commands.train import add_arguments, config_from_args
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    cfg = config_from_args(parser.parse_args(ARGS))
+    L.seed_everything(cfg.train.seed, verbose=False)
+    return {k: v.detach().clone() for k, v in build_model(cfg).state_dict().items()}
+
+
+@pytest.mark.slow
+def test_sigkill_leaves_only_complete_checkpoints(runs):
+    k = runs["after_kill"]
+    assert k["returncode"] == -signal.SIGKILL
+    # The kill may land between step<N>.ckpt and last.ckpt: last then holds the previous
+    # interval, which is all a kill may cost.
+    assert k["files"]["last.ckpt"] >= k["seen"] - 2
+    assert not k["stray"] and not k["weights"]
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_matches_uninterrupted_run(runs):
+    killed, clean = runs["killed"], runs["clean"]
+    assert _step_of(killed / "checkpoints" / "last.ckpt") == MAX_STEPS
+    assert _step_of(clean / "checkpoints" / "last.ckpt") == MAX_STEPS
+    with safe_open(str(killed / "model.safetensors"), framework="pt") as f:
+        assert f.metadata()["global_step"] == str(MAX_STEPS)
+    wa, wb = _weights(killed), _weights(clean)
+    assert wa.keys() == wb.keys()
+    start = _weights_at_init()
+    moved = max(float((wb[k].float() - start[k].float()).abs().max()) for k in wb if k in start)
+    assert moved > 1e-4  # training changed the weights, so equality below means something
+    worst = max(float((wa[k].float() - wb[k].float()).abs().max()) for k in wa)
+    assert worst <= 1e-5, f"resumed weights differ from the uninterrupted run by up to {worst:g}"
+    # The log from before the kill is kept beside the resumed one, so the run's curve is whole.
+    def steps(path: Path) -> set[int]:
+        with open(path) as f:
+            return {int(row["step"]) for row in csv.DictReader(f) if row.get("step")}
+    before, after = steps(killed / "logs" / "metrics.part1.csv"), steps(killed / "logs" / "metrics.csv")
+    assert before and after and min(before) < min(after) and max(after) >= MAX_STEPS - 1
+    # ... and the losses logged after the resume are the uninterrupted run's, to the digit.
+    resumed = dict(_losses(killed))
+    assert resumed and all(resumed[s] == loss for s, loss in _losses(clean) if s in resumed)
+
+
+@pytest.mark.slow
+def test_same_seed_and_threads_give_identical_weights_and_losses(runs):
+    """Bit-identical, although this run loads data in a worker process and validates after every
+    step (a validation pass must not draw from the RNG the training step's flips use)."""
+    wa, wb = _weights(runs["clean"]), _weights(runs["same"])
+    assert wa.keys() == wb.keys()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    la, lb = _losses(runs["clean"]), _losses(runs["same"])
+    assert len(la) == MAX_STEPS and la == lb
+
+
+@pytest.mark.slow
+def test_another_seed_gives_other_weights(runs):
+    wa, wc = _weights(runs["clean"]), _weights(runs["other"])
+    moved = max(float((wa[k].float() - wc[k].float()).abs().max()) for k in wa)
+    assert moved > 1e-3
+    assert _losses(runs["clean"]) != _losses(runs["other"])
+
+
+@pytest.mark.slow
+def test_metrics_json_records_what_determines_the_run(runs):
+    clean = runs["clean"]
+    metrics = json.loads((clean / "metrics.json").read_text())
+    assert metrics["count"] == 2 and {"mean", "ratio_stats", "protocol", "per_image"} <= metrics.keys()
+    # The test metrics are Monodepth2's, computed here in NumPy from the saved model's own
+    # predictions under the protocol the file names.
+    import torch.nn.functional as F
+
+    from numpy_reference import reference_metrics
+    from physdepth.data.registry import build_dataset
+    from physdepth.inference import load
+    proto = metrics["protocol"]
+    predictor = load(clean)
+    dataset = build_dataset("synth:night", "test", 32, 64, with_sources=False, num_samples=2,
+                            seed=3)   # the run's seed picks its scenes, test split included
+    refs = []
+    for i, row in enumerate(metrics["per_image"]):
+        sample = dataset[i]
+        gt = sample["depth"][0].numpy()
+        pred = F.interpolate(predictor(sample["image"][None]), size=gt.shape, mode="bilinear",
+                             align_corners=False)[0, 0].numpy()
+        refs.append(reference_metrics(pred, gt, proto["min_depth"], proto["max_depth"], proto.get("crop")))
+        assert row["name"] == sample["name"]
+        assert row["abs_rel"] == pytest.approx(refs[-1]["abs_rel"], rel=1e-4)
+    for name in ("abs_rel", "rmse", "a1"):
+        assert metrics["mean"][name] == pytest.approx(sum(r[name] for r in refs) / len(refs), rel=1e-4)
     run = metrics["run"]
-    assert run["seed"] == 0 and run["threads"] == 1 and run["num_workers"] == 0
+    assert run["seed"] == 3 and run["threads"] == 1 and run["num_workers"] == 0
     assert run["deterministic"] is True and run["deterministic_algorithms"] is True
     assert run["deterministic_warn_only"] is True
-    assert run["max_steps"] == run["global_step"] == STEPS and run["resumed"] is False
+    assert run["max_steps"] == run["global_step"] == MAX_STEPS and run["resumed"] is False
     assert 0 < run["wall_s"]["train"] <= run["wall_s"]["total"]
     import lightning
     import numpy
     import timm
+
     import physdepth
     v = run["versions"]
     assert v["python"] == platform.python_version() and v["torch"] == torch.__version__
@@ -85,27 +227,8 @@ def test_metrics_json_records_what_determines_the_run(run_a):
     assert p["machine"] == platform.machine() and p["cpu_model"] and p["cpu_count"] >= 1
     assert p["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     # The resolved config, the same tree the run folder's config.yaml holds.
-    assert run["config"] == yaml.safe_load((run_a / "config.yaml").read_text())
-    assert run["config"]["train"]["seed"] == 0 and run["config"]["data"]["height"] == 32
-
-
-def test_same_seed_and_threads_give_identical_weights_and_losses(run_a, tmp_path):
-    """Bit-identical, although B loads data in a worker process and validates after every step
-    (a validation pass must not draw from the RNG the training step's flips use)."""
-    b = _fit(tmp_path / "b", "train.seed=0", "data.num_workers=1", "train.val_every=1")
-    wa, wb = load_file(str(run_a / "model.safetensors")), load_file(str(b))
-    assert wa.keys() == wb.keys()
-    assert all(torch.equal(wa[k], wb[k]) for k in wa)
-    la, lb = _losses(run_a), _losses(b.parent)
-    assert len(la) == STEPS and la == lb
-
-
-def test_another_seed_gives_other_weights(run_a, tmp_path):
-    c = _fit(tmp_path / "c", "train.seed=1", "data.num_workers=0")
-    wa, wc = load_file(str(run_a / "model.safetensors")), load_file(str(c))
-    moved = max(float((wa[k].float() - wc[k].float()).abs().max()) for k in wa)
-    assert moved > 1e-3
-    assert _losses(run_a) != _losses(c.parent)
+    assert run["config"] == yaml.safe_load((clean / "config.yaml").read_text())
+    assert run["config"]["train"]["seed"] == 3 and run["config"]["data"]["height"] == 32
 
 
 def test_threads_refused_below_zero(capsys):
