@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -381,3 +382,99 @@ def test_compute_losses_under_bf16_autocast_matches_float32():
     assert res["terms"]["photometric"].item() == pytest.approx(ref.item(), rel=0.02)
     assert res["terms"]["smoothness"].item() == pytest.approx(terms_fp32["smoothness"].item(), rel=5e-3)
     assert res["terms"]["warp_valid_fraction"].item() == terms_fp32["warp_valid_fraction"].item()
+
+
+# --------------------------------------------------------------------------- mutation-tested details
+def test_rca_fidelity_adds_exactly_its_weight_times_mean_abs_f_minus_red():
+    """loss.rca_fidelity > 0 adds w·mean|f(R) − mean_c(red)| (f(R) kept near the radiance R):
+    the total changes by exactly that, computed here by hand from the output's f_r and red."""
+    torch.manual_seed(0)
+    batch, out, aa, t, _ = _scene_batch()
+    out.red = torch.rand(1, 3, 48, 64)                       # (B, C, H, W): averaged over C
+    base_cfg = LossConfig(photometric=0.0, velocity=0.0, smoothness=0.0)
+    base = compute_losses(batch, out, aa, t, base_cfg)
+    assert "rca_fidelity" not in base["terms"]               # weight 0: not computed
+    w = 0.7
+    res = compute_losses(batch, out, aa, t, LossConfig(photometric=0.0, velocity=0.0, smoothness=0.0,
+                                                       rca_fidelity=w))
+    f = out.f_r.detach().numpy().astype(np.float64)[0, 0]           # (H, W)
+    r = out.red.numpy().astype(np.float64)[0]                         # (3, H, W)
+    by_hand = float(np.mean(np.abs(f - (r[0] + r[1] + r[2]) / 3)))
+    assert by_hand > 0.05                                    # a real gap, not a vanishing term
+    assert res["terms"]["rca_fidelity"].item() == pytest.approx(by_hand, rel=1e-5)
+    assert res["loss"].item() - base["loss"].item() == pytest.approx(w * by_hand, rel=1e-4)
+    assert res["loss"].item() == pytest.approx(res["terms"]["rca"].item() + w * by_hand, rel=1e-5)
+    # The term pulls f(R) towards R: its gradient on f(R) is w·sign(f − R̄)/N.
+    f_r = out.f_r.clone().requires_grad_(True)
+    out.f_r = f_r
+    compute_losses(batch, out, aa, t, LossConfig(photometric=0.0, velocity=0.0, smoothness=0.0, rca=1e-12,
+                                                 rca_fidelity=w))["loss"].backward()
+    expected = w * torch.sign(f_r.detach() - out.red.mean(1, keepdim=True)) / f_r.numel()
+    assert torch.allclose(f_r.grad, expected, atol=1e-9)
+
+
+def test_photometric_term_clamps_disparity_to_the_depth_range():
+    """Disparities beyond [1/max_depth, 1/min_depth] warp as the range's ends: the term equals
+    that of the clamped disparity, and that of a warp done here by hand at the clamped depth;
+    without the clamp this scene's loss would be measurably different."""
+    target, source, depth, aa, t, K = plane_scene()
+    lo, hi = 4.75, 5.3                                      # the plane spans 4.47 … 5.67 m
+    assert (depth < lo).float().mean() > 0.2 and (depth > hi).float().mean() > 0.2
+    disp = 1.0 / depth
+    cfg = LossConfig(photometric_channels="RGB")
+
+    def term(d):
+        torch.manual_seed(0)                                 # the same automask tie-break noise
+        value, _ = objective.photometric_term(target, source[:, None], K, [d], aa[:, None], t[:, None],
+                                              cfg, min_depth=lo, max_depth=hi)
+        return value.item()
+
+    def by_hand(depth_map):
+        warped, _ = warp(source, depth_map, pose_vec_to_matrix(aa, t), K)
+        torch.manual_seed(0)
+        return photometric_loss(target, warped[:, None], source[:, None], automask=True).loss.item()
+
+    clamped_depth = depth.clamp(lo, hi)
+    assert term(disp) == pytest.approx(term(disp.clamp(1 / hi, 1 / lo)), rel=1e-6)
+    assert term(disp) == pytest.approx(by_hand(clamped_depth), rel=1e-5)
+    assert abs(by_hand(depth) - by_hand(clamped_depth)) > 0.2 * by_hand(clamped_depth)
+
+
+def test_rca_valid_leaves_out_radiance_on_its_clamps():
+    """rca_valid: f(R) on the PPM's clamp (FR_EPS, black) or at 1 (saturated) teaches nothing, nor
+    does d_R on its floor or ceiling; the RCA term is the mean over the rest only."""
+    from physdepth.losses.rca import DEPTH_FLOOR, FR_EPS, rca_valid
+    d_r = torch.tensor([[[[20.0, 20.0, 20.0, 20.0, DEPTH_FLOOR, 80.0]]]])
+    f_r = torch.tensor([[[[0.5, FR_EPS, 1.0, 0.3, 0.5, 0.5]]]])
+    expected = torch.tensor([[[[True, False, False, True, False, False]]]])
+    assert torch.equal(rca_valid(d_r, f_r, 80.0), expected)
+    assert torch.equal(rca_valid(d_r, None, 80.0), torch.tensor([[[[True] * 4 + [False, False]]]]))
+    # Through the objective: saturated / black pixels with a wildly wrong d_R do not count.
+    depth = torch.full((1, 1, 1, 6), 10.0)
+    out = SimpleNamespace(depth=depth, depths=[depth], disparities=[1 / depth], d_r=d_r, f_r=f_r,
+                          mu=None, lam=None)
+    batch = {"image": torch.rand(1, 3, 1, 6)}
+    res = compute_losses(batch, out, None, None, LossConfig(velocity=0.0, smoothness=0.0))
+    assert res["terms"]["rca_valid_fraction"].item() == pytest.approx(2 / 6)
+    assert res["terms"]["rca"].item() == pytest.approx((10 / 80) ** 2, rel=1e-6)   # |20 − 10| / 80
+
+
+def test_automask_tie_break_noise_is_tiny():
+    """The tie-break noise only breaks exact ties: a warped source that beats the unwarped one by
+    1e-3 wins at every pixel, and the loss is that warped error to within 1e-5."""
+    torch.manual_seed(0)
+    target = torch.rand(2, 3, 32, 40)
+    warped = (target[:, None] + 0.05 * torch.randn(2, 2, 3, 32, 40)).clamp(0, 1)
+    reproj = torch.stack([reprojection_error(warped[:, s], target) for s in range(2)], 1)[:, :, 0]
+    identity = reproj + 1e-3                                  # (B, S, H, W): just worse everywhere
+    torch.manual_seed(1)
+    res = photometric_loss(target, warped, identity=identity, automask=True)
+    assert res.automask.all()
+    best = reproj.min(dim=1, keepdim=True).values
+    assert torch.allclose(res.error, best, atol=1e-6)
+    assert res.loss.item() == pytest.approx(best.mean().item(), abs=1e-6)
+    # An exact tie is broken by the noise, either way, but the error stays the tied value.
+    torch.manual_seed(2)
+    tie = photometric_loss(target, warped[:, :1], identity=reproj[:, :1].clone(), automask=True)
+    assert 0.3 < tie.automask.float().mean().item() < 0.7
+    assert (tie.error - reproj[:, :1]).abs().max().item() < 1e-4

@@ -229,3 +229,47 @@ def test_evaluate_command_prints_table_and_writes_json(tmp_path, monkeypatch, ca
     assert result["count"] == 3 and result["mean"]["abs_rel"] == pytest.approx(0.2, rel=1e-6)
     assert result["protocol"]["max_depth"] == 50 and result["protocol"]["dataset"] == "synth:night"
     assert [p.name for p in out.parent.iterdir()] == ["eval.json"]  # no temp file left
+
+
+def _bilinear_upsample_by_hand(a: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Half-pixel-centre bilinear resize (torch's align_corners=False), written out: output pixel
+    i samples the input at (i + 0.5)·H_in/H − 0.5, clamped to the first / last row."""
+    hi, wi = a.shape
+    out = np.empty((h, w))
+    for i in range(h):
+        y = min(max((i + 0.5) * hi / h - 0.5, 0.0), hi - 1)
+        y0 = int(math.floor(y))
+        y1, fy = min(y0 + 1, hi - 1), y - y0
+        for j in range(w):
+            x = min(max((j + 0.5) * wi / w - 0.5, 0.0), wi - 1)
+            x0 = int(math.floor(x))
+            x1, fx = min(x0 + 1, wi - 1), x - x0
+            out[i, j] = ((1 - fy) * ((1 - fx) * a[y0, x0] + fx * a[y0, x1])
+                         + fy * ((1 - fx) * a[y1, x0] + fx * a[y1, x1]))
+    return out
+
+
+def test_evaluate_resizes_bilinearly_to_the_gt_size():
+    """A 4×6 prediction scored on 8×12 ground truth is upsampled bilinearly (Monodepth2): GT equal
+    to the hand-computed bilinear upsampling of a ramp scores 0; the nearest-neighbour upsampling
+    of the same ramp would be off by a quarter step at every other column."""
+    from physdepth.eval.evaluate import resize_to
+    r, c = np.mgrid[0:4, 0:6]
+    pred = 10.0 + 2.0 * c + 1.5 * r                                   # metres, 10 … 24.5
+    gt = _bilinear_upsample_by_hand(pred, 8, 12)
+    # The ramp's bilinear upsampling, in closed form: 10 + 2·clamp(j/2 − 1/4) + 1.5·clamp(i/2 − 1/4).
+    i, j = np.mgrid[0:8, 0:12]
+    assert np.allclose(gt, 10 + 2 * np.clip(j / 2 - 0.25, 0, 5) + 1.5 * np.clip(i / 2 - 0.25, 0, 3))
+    resized = resize_to(torch.tensor(pred, dtype=torch.float64)[None, None], (8, 12))
+    assert np.allclose(resized[0, 0].numpy(), gt, atol=1e-12)
+    data = [_sample(torch.tensor(gt), torch.tensor(pred), "ramp")]
+    res = evaluate(_decoder, data, Protocol(median_scaling=False), progress=False)
+    assert res.per_image[0]["n_valid"] == 96
+    assert res.mean["abs_rel"] == pytest.approx(0.0, abs=1e-6)
+    assert res.mean["rmse"] == pytest.approx(0.0, abs=1e-4)
+    nearest = np.kron(pred, np.ones((2, 2)))
+    assert np.mean(np.abs(nearest - gt) / gt) > 0.01                  # what a nearest resize would score
+    # The study scores at GT size the same way (Protocol.score).
+    scored = Protocol(median_scaling=False).score(torch.tensor(pred, dtype=torch.float32)[None, None],
+                                                  torch.tensor(gt, dtype=torch.float32)[None])
+    assert scored[0]["abs_rel"] == pytest.approx(0.0, abs=1e-6)

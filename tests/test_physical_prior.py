@@ -361,7 +361,45 @@ def test_study_takes_the_dark_channel_reference(tmp_path) -> None:
     assert main(["study", "--model", "dcp", "--data", f"folder:{data}", "--height", "32", "--width", "64",
                  "--max-images", "2", "--betas", "0,0.05", "--no-progress", "--out", str(tmp_path / "s")]) == 0
     study = json.loads((tmp_path / "s" / "study.json").read_text())
-    assert "dcp" in json.dumps(study)
+    assert list(study["models"]) == ["dcp"] and study["betas"] == [0.0, 0.05]
+    dcp = study["models"]["dcp"]
+    proto = study["protocol"]
+    assert proto["median_scaling"] and dcp["n_images"] == 2 and len(dcp["per_image"]) == 2
+
+    # Every per-level number is the dark-channel-prior depth of that image attenuated here by
+    # hand (I·t + A·(1 − t), t = exp(−β·D), holes at the hole depth), scored under the protocol.
+    import numpy as np
+
+    from physdepth.data.folder import FolderDataset
+    from physdepth.eval.metrics import depth_metrics
+    ds = FolderDataset(data, "test", 32, 64, with_sources=False)
+    airlight = torch.tensor(study["airlight"], dtype=torch.float32).view(3, 1, 1)
+    assert study["airlight"] == pytest.approx([0.1, 0.1, 0.1])
+    for i, row in enumerate(dcp["per_image"]):
+        sample = ds[i]
+        image, gt = sample["image"].float(), sample["depth"].float()
+        assert row["name"] == sample["name"] and gt.shape[-2:] == image.shape[-2:]
+        hole_filled = torch.where(gt > 0, gt, torch.full_like(gt, float(study["hole_depth"])))
+        by_hand, constant = [], None
+        for beta in study["betas"]:
+            t = torch.exp(-beta * hole_filled)
+            hazy = image * t + airlight * (1 - t)
+            pred = dark_channel_depth(hazy[None].clamp(0, 1))[0, 0].numpy()
+            m = depth_metrics(pred, gt[0].numpy(), proto["min_depth"], proto["max_depth"],
+                              median_scaling=True, crop=proto["crop"])
+            by_hand.append(m["abs_rel"])
+            constant = depth_metrics(np.ones_like(pred), gt[0].numpy(), proto["min_depth"],
+                                     proto["max_depth"], median_scaling=True, crop=proto["crop"])["abs_rel"]
+        assert all(math.isfinite(e) and e > 0 for e in row["abs_rel"]), row   # (DCP is poor at night)
+        assert row["abs_rel"] == pytest.approx(by_hand, rel=1e-5), (row["abs_rel"], by_hand)
+        # Not a constant map: a flat depth scores the same at every β (and has no ρ); DCP does not.
+        assert all(abs(e - constant) > 1e-3 for e in row["abs_rel"]), (row["abs_rel"], constant)
+        assert abs(by_hand[1] - by_hand[0]) > 1e-4
+        assert row["rho"] == pytest.approx(1.0 if by_hand[1] > by_hand[0] else -1.0)   # two levels: ±1
+    curve = np.mean([r["abs_rel"] for r in dcp["per_image"]], axis=0)
+    assert dcp["curve"] == pytest.approx(curve.tolist(), rel=1e-9)
+    assert dcp["score"] == pytest.approx(np.mean([r["rho"] for r in dcp["per_image"]]))
+    assert dcp["n_scored"] == 2 and dcp["skipped_constant"] == 0
 
 
 def test_koschmieder_rows_start_with_most_of_a_fog_frame_in_the_rca_mask() -> None:
