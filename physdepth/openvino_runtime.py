@@ -22,6 +22,7 @@ import torch
 
 from .errors import UserError
 from .predictor_base import PredictorBase, run_at_size
+from .signals import keep_alternate_signal_stack
 
 
 def _openvino():
@@ -78,8 +79,24 @@ class OpenVinoPredictor(PredictorBase):
         self.threads = int(threads or torch.get_num_threads())
         config = {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
                   "NUM_STREAMS": 1, "INFERENCE_NUM_THREADS": self.threads}
-        self.compiled = core.compile_model(model, "CPU", config)
-        self.request = self.compiled.create_infer_request()
+        # OpenVINO's CPU plugin swaps the thread's alternate signal stack when it compiles and
+        # when its objects go away, and can leave an unmapped one behind: the next signal then
+        # kills the process (physdepth/signals.py). Both steps keep the stack the thread had.
+        with keep_alternate_signal_stack():
+            self._core = core
+            self.compiled = core.compile_model(model, "CPU", config)
+            self.request = self.compiled.create_infer_request()
+
+    def close(self) -> None:
+        """Release the OpenVINO objects now (also done when the predictor is garbage-collected),
+        leaving the thread's alternate signal stack as it was."""
+        with keep_alternate_signal_stack():
+            for name in ("request", "compiled", "_core"):
+                self.__dict__.pop(name, None)
+
+    def __del__(self) -> None:
+        if "compiled" in self.__dict__ and keep_alternate_signal_stack is not None:
+            self.close()
 
     def _run(self, images: torch.Tensor) -> torch.Tensor:
         """The network at the export size: (B,3,h,w) -> (B,1,h,w); a fixed-batch graph runs in

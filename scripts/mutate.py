@@ -42,6 +42,10 @@ class Mutation:
     new: str
     tests: tuple[str, ...]  # pytest node ids / files (relative to the root) that must catch it
     description: str
+    also: tuple[tuple[str, str], ...] = ()   # further (old, new) edits of the same file, each once
+
+    def edits(self) -> tuple[tuple[str, str], ...]:
+        return ((self.old, self.new), *self.also)
 
 
 LOSSES = "tests/test_losses.py"
@@ -85,12 +89,30 @@ MUTATIONS = [
              "        elif path.is_file():\n            read_image(path)\n",
              "        elif path.is_file():\n            pass\n",
              ("tests/test_bad_input.py::test_predict_checks_every_input_before_writing_anything",),
-             "predict no longer decodes every image before writing (writes as it goes)"),
+             "predict writes as it goes: no decode of every image up front, and the staged "
+             "outputs of the good inputs are moved under --out even when a later input fails",
+             also=(("        _commit(stage, out)\n    finally:\n        shutil.rmtree(stage, ignore_errors=True)\n",
+                    "    finally:\n        _commit(stage, out)\n        shutil.rmtree(stage, ignore_errors=True)\n"),)),
+    Mutation("D1c", "physdepth/commands/predict.py",
+             "        _commit(stage, out)\n    finally:\n        shutil.rmtree(stage, ignore_errors=True)\n",
+             "    finally:\n        _commit(stage, out)\n        shutil.rmtree(stage, ignore_errors=True)\n",
+             ("tests/test_bad_input.py::test_video_pixel_limit_is_checked_on_every_frame",),
+             "a clip refused at a late frame still leaves the outputs of the frames before it"),
     Mutation("D1b", "physdepth/commands/predict.py",
              '        if not Path(item).exists():\n            raise UserError(f"{item}: input not found")\n',
              "        pass\n",
              ("tests/test_bad_input.py::test_predict_checks_every_input_before_writing_anything",),
-             "predict no longer refuses a missing input before writing"),
+             "predict no longer refuses a missing input before writing, and commits what it staged "
+             "even when it fails",
+             also=(("        _commit(stage, out)\n    finally:\n        shutil.rmtree(stage, ignore_errors=True)\n",
+                    "    finally:\n        _commit(stage, out)\n        shutil.rmtree(stage, ignore_errors=True)\n"),)),
+    Mutation("F1", "physdepth/openvino_runtime.py",
+             "        with keep_alternate_signal_stack():\n            self._core = core\n",
+             "        if True:\n            self._core = core\n",
+             ("tests/test_export.py::test_openvino_matches_pytorch",),
+             "OpenVINO's swaps of the alternate signal stack are not undone (the silent segfault)",
+             also=(("        with keep_alternate_signal_stack():\n            for name in",
+                    "        if True:\n            for name in"),)),
     Mutation("E1", "physdepth/train.py",
              "    with keep_fatal_signal_handlers():  # Lightning's teardown would reset faulthandler's\n"
              "        trainer.fit(",
@@ -116,10 +138,12 @@ def apply(m: Mutation, copy: Path) -> str | None:
     if not path.is_file():
         return f"{m.file} not found"
     text = path.read_text()
-    count = text.count(m.old)
-    if count != 1:
-        return f"old text found {count} times in {m.file} (need exactly 1)"
-    path.write_text(text.replace(m.old, m.new))
+    for i, (old, new) in enumerate(m.edits()):
+        count = text.count(old)
+        if count != 1:
+            return f"old text {i + 1} found {count} times in {m.file} (need exactly 1)"
+        text = text.replace(old, new)
+    path.write_text(text)
     return None
 
 

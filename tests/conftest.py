@@ -6,7 +6,9 @@
   traceback of every thread. The last START without an END names the test that crashed;
   ``.ci/run`` prints these files when the run fails.
 - faulthandler is re-armed on that file before every test, so a library that resets the fatal
-  signal handlers cannot silence it; a test that leaves them changed fails in teardown.
+  signal handlers cannot silence it; a test that leaves them changed fails in teardown, and so
+  does one that leaves the thread's alternate signal stack changed (OpenVINO's CPU plugin left
+  an unmapped one, and the next SIGCHLD killed the suite without a word: physdepth/signals.py).
 - Under CI=true a skipped test fails the run (nothing may vanish from a green CI).
 - torch's intra-op thread count is restored after every module, so no module's thread count
   depends on which modules ran before it.
@@ -21,7 +23,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from physdepth.signals import handler_addresses
+from physdepth.signals import set_alternate_stack, alternate_stack, handler_addresses, is_mapped
 
 _LOG = {"file": None}
 _SIGNALS = {"before": None}
@@ -71,11 +73,19 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
     # a crash in this one prints its traceback.
     _arm_faulthandler()
     _SIGNALS["before"] = handler_addresses()
+    _SIGNALS["stack"] = alternate_stack()
 
 
 @pytest.hookimpl(trylast=True)
 def pytest_runtest_teardown(item: pytest.Item, nextitem) -> None:
     before, _SIGNALS["before"] = _SIGNALS["before"], None
+    stack, _SIGNALS["stack"] = _SIGNALS.get("stack"), None
+    if stack is not None and alternate_stack() != stack:
+        now = alternate_stack()
+        set_alternate_stack(stack)   # a stale stack would kill this process at the next signal
+        raise AssertionError(f"{item.nodeid} left the thread's alternate signal stack changed "
+                             f"({now[0]:#x}, {'mapped' if is_mapped(now[0]) else 'NOT MAPPED'}; "
+                             "OpenVINO swaps it: physdepth/signals.py)")
     if before is not None and handler_addresses() != before:
         _arm_faulthandler()
         raise AssertionError(f"{item.nodeid} changed the fatal-signal handlers (SIGSEGV & co.): "

@@ -6,6 +6,7 @@ trained for a few steps (so its depth varies across the image and an error bound
 means something); every test reads that one file, and the int8 tests one int8 file made from it."""
 from __future__ import annotations
 
+import gc
 import json
 
 import numpy as np
@@ -21,6 +22,7 @@ from physdepth.export import (META_CONFIG, META_SIZE, DepthOnly, OnnxPredictor, 
 from physdepth.inference import Predictor, load
 from physdepth.models.physdepth import PhysDepth, model_config
 from physdepth.quantize import INT8_MAX_MEDIAN_REL, META_QUANT, DepthError, synthetic_frames
+from physdepth.signals import alternate_stack, is_mapped
 
 H, W = 64, 96
 pytestmark = pytest.mark.usefixtures("one_thread")   # tests/conftest.py
@@ -289,6 +291,7 @@ def test_openvino_matches_pytorch(exported, quantized):
     pytest.importorskip("openvino")
     from physdepth.openvino_runtime import OpenVinoPredictor
     ckpt, out, cfg, _ = exported
+    stack_before = alternate_stack()
     torch_pred = load(ckpt)
     ov_pred = load(out, runtime="openvino")
     assert isinstance(ov_pred, OpenVinoPredictor) and ov_pred.runtime == "openvino"
@@ -308,6 +311,11 @@ def test_openvino_matches_pytorch(exported, quantized):
     assert error.median <= INT8_MAX_MEDIAN_REL, error
     with pytest.raises(UserError, match="CPU"):
         OpenVinoPredictor(out, device="cuda")
+    # Two OpenVINO models released in the order they were made leave this thread's alternate
+    # signal stack as it was (unkept, OpenVINO leaves an unmapped one: tests/test_signals.py).
+    del ov_pred, ov_int8
+    gc.collect()
+    assert alternate_stack() == stack_before and is_mapped(stack_before[0])
 
 
 def test_predict_cli_runs_openvino(exported, tmp_path):
