@@ -3,20 +3,47 @@
 Weights are stored as safetensors with the config in the metadata. Lightning `.ckpt` files are
 read with `torch.load(weights_only=True)`, so a file that would need to run code to load is
 refused instead of executed.
+
+Before anything is loaded, the sizes a file declares are checked against caps tied to the
+models PhysDepth builds (below): a safetensors header is parsed here, a `.ckpt`'s zip members
+are listed, so a hostile file is refused before it can make us allocate.
 """
 from __future__ import annotations
 
+import copy
 import json
+import math
 import os
 import pickle
+import zipfile
 from pathlib import Path
+from typing import Any
 
 import torch
 
-from .config import Config, ConfigError, config_from_dict
-from .errors import UserError
+from .config import Config, ConfigError, config_from_dict, excerpt
+from .errors import DataError, UserError
+from .safe_pickle import check_zip_member
 
 CONFIG_KEY = "physdepth_config"
+
+# Caps on what a weight file may declare. The largest preset (vitb32) holds 565 MiB of float32
+# weights in 407 tensors, its largest tensor 31.5 MiB (decoder.up_convs.0.0.weight); the caps
+# leave room for a larger timm encoder (model.encoder is any timm name) without letting a file
+# ask for arbitrary memory.
+MAX_TENSOR_BYTES = 256 << 20             # one tensor: 8x the largest of any preset
+MAX_WEIGHTS_BYTES = 4 << 30              # a .safetensors: 7x the largest preset
+MAX_CKPT_BYTES = 3 * MAX_WEIGHTS_BYTES + (256 << 20)  # + Adam's two moments + small state
+MAX_CKPT_MEMBERS = 100_000
+# torch.save stores zip members uncompressed (ratio 1; float weights would deflate ~1.1x): a
+# member over 1 MiB that inflates more than 10x is a bomb, not a checkpoint.
+MAX_CKPT_RATIO = 10
+CKPT_RATIO_FLOOR = 1 << 20
+SAFETENSORS_MAX_HEADER = 100_000_000     # safetensors' own limit on its JSON header
+# bytes per element of each safetensors dtype
+_ST_ITEMSIZE = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E4M3": 1, "F8_E4M3FNUZ": 1, "F8_E5M2": 1,
+                "F8_E5M2FNUZ": 1, "F8_E8M0": 1, "I16": 2, "U16": 2, "F16": 2, "BF16": 2,
+                "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8, "C64": 8}
 
 
 def save_weights(model: torch.nn.Module, cfg: Config, path: str | Path,
@@ -44,22 +71,87 @@ def _resolve(path: Path) -> Path:
     return path
 
 
-def _read_safetensors(path: Path) -> tuple[dict, dict[str, torch.Tensor]]:
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
+def read_safetensors_header(path: str | Path, max_tensor: int = MAX_TENSOR_BYTES,
+                            max_total: int = MAX_WEIGHTS_BYTES) -> tuple[dict[str, str], dict[str, Any]]:
+    """(metadata, tensor entries) of a safetensors file, read from its header only.
+
+    The format: 8 bytes little-endian header length, a JSON header {name: {dtype, shape,
+    data_offsets}, "__metadata__": {str: str}}, then the data. Refuses (one-line UserError) a
+    header that is malformed, a tensor whose shape x dtype disagrees with its byte range or is
+    over `max_tensor`, a total over `max_total`, and data that does not end with the file."""
+    path = Path(path)
+    bad = f"{path}: not a readable safetensors file"
     try:
-        from safetensors import safe_open
-        with safe_open(str(path), framework="pt") as f:
-            metadata = f.metadata() or {}
-        tensors = load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise UserError(f"{path}: not a readable safetensors file ({exc})") from None
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(8)
+            n = int.from_bytes(head, "little") if len(head) == 8 else -1
+            if n < 2 or n > SAFETENSORS_MAX_HEADER or 8 + n > size:
+                raise UserError(f"{bad} (header length {n} does not fit its {size} bytes)")
+            raw = f.read(n)
+    except OSError as exc:
+        raise UserError(f"{bad} ({excerpt(str(exc), 120)})") from None
+    try:
+        header = json.loads(raw)
+    except RecursionError:
+        raise UserError(f"{bad} (its header nests too deeply)") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise UserError(f"{bad} (header is not JSON: {excerpt(str(exc), 120)})") from None
+    if not isinstance(header, dict):
+        raise UserError(f"{bad} (header is not a JSON object)")
+    metadata = header.pop("__metadata__", None) or {}
+    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
+        raise UserError(f"{bad} (__metadata__ is not a mapping of strings)")
+    total, end = 0, 0
+    for name, entry in header.items():
+        where = f"{path}: tensor {excerpt(repr(name), 80)}"
+        try:
+            dtype, shape, (begin, stop) = entry["dtype"], entry["shape"], entry["data_offsets"]
+            itemsize = _ST_ITEMSIZE[dtype]
+            if not all(isinstance(d, int) and d >= 0 for d in [*shape, begin, stop]) or stop < begin:
+                raise ValueError
+        except (TypeError, KeyError, ValueError):
+            raise UserError(f"{where}: malformed header entry (dtype / shape / data_offsets)") from None
+        nbytes = math.prod(shape) * itemsize
+        if nbytes != stop - begin:
+            raise UserError(f"{where}: shape {tuple(shape)} of {dtype} is {nbytes} bytes, its data "
+                            f"range {stop - begin}: refused")
+        if nbytes > max_tensor:
+            raise UserError(f"{where}: {nbytes} bytes, over the cap of {max_tensor} for one tensor")
+        total += nbytes
+        end = max(end, stop)
+    if total > max_total:
+        raise UserError(f"{path}: tensors total {total} bytes, over the cap of {max_total}")
+    if 8 + n + end != size:
+        raise UserError(f"{bad} (its header declares {8 + n + end} bytes, the file has {size}: "
+                        "truncated or padded)")
+    return metadata, header
+
+
+def _safetensors_config(path: Path) -> Any:
+    """The config dict in a safetensors file's metadata (its sizes checked, nothing loaded)."""
+    metadata, _ = read_safetensors_header(path)
     if CONFIG_KEY not in metadata:
         raise UserError(f"{path}: not a PhysDepth weights file (no {CONFIG_KEY} in its metadata)")
     try:
-        return json.loads(metadata[CONFIG_KEY]), tensors
+        return json.loads(metadata[CONFIG_KEY])
+    except RecursionError:
+        raise UserError(f"{path}: {CONFIG_KEY} metadata nests too deeply to be a config") from None
     except json.JSONDecodeError as exc:
         raise UserError(f"{path}: {CONFIG_KEY} metadata is not valid JSON ({exc})") from None
+
+
+def _safetensors_tensors(path: Path) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise UserError(f"{path}: not a readable safetensors file ({excerpt(str(exc), 120)})") from None
+
+
+def _read_safetensors(path: Path) -> tuple[dict, dict[str, torch.Tensor]]:
+    return _safetensors_config(path), _safetensors_tensors(path)
 
 
 def _unpickling_refusal(path: Path, exc: Exception) -> UserError:
@@ -72,21 +164,92 @@ def _unpickling_refusal(path: Path, exc: Exception) -> UserError:
     return UserError(f"{path}: not a readable checkpoint (not a PyTorch / Lightning file, or corrupted)")
 
 
-def _read_lightning(path: Path) -> tuple[dict, dict[str, torch.Tensor]]:
+def check_ckpt_archive(path: Path) -> None:
+    """Refuse, before torch.load, a `.ckpt` that is not the zip torch.save writes or whose
+    members declare more than a PhysDepth checkpoint can hold (each, in all) or inflate like
+    a zip bomb: torch allocates every member's declared size when it loads it."""
+    try:
+        if not zipfile.is_zipfile(path):
+            raise UserError(f"{path}: not a readable checkpoint (not the zip archive torch.save "
+                            "writes: truncated, or another format)")
+        with zipfile.ZipFile(path) as zf:
+            members = zf.infolist()
+    except (OSError, zipfile.BadZipFile, ValueError) as exc:
+        raise UserError(f"{path}: not a readable checkpoint ({excerpt(str(exc), 120)})") from None
+    if len(members) > MAX_CKPT_MEMBERS:
+        raise UserError(f"{path}: {len(members)} zip members, over the cap of {MAX_CKPT_MEMBERS}")
+    try:
+        for info in members:
+            check_zip_member(info, str(path), MAX_CKPT_BYTES, MAX_CKPT_RATIO, CKPT_RATIO_FLOOR)
+    except DataError as exc:
+        raise UserError(str(exc)) from None
+    total = sum(info.file_size for info in members)
+    if total > MAX_CKPT_BYTES:
+        raise UserError(f"{path}: members total {total} bytes uncompressed, over the cap of "
+                        f"{MAX_CKPT_BYTES} for a PhysDepth checkpoint")
+
+
+def _load_lightning(path: Path) -> dict:
+    """The checkpoint dict of a PhysDepth Lightning `.ckpt`, read without running code."""
+    check_ckpt_archive(path)
     try:
         ckpt = torch.load(str(path), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         raise _unpickling_refusal(path, exc) from None
-    except (RuntimeError, EOFError, OSError, ValueError, IndexError, KeyError) as exc:
+    except (RuntimeError, EOFError, OSError, ValueError, IndexError, KeyError, RecursionError,
+            zipfile.BadZipFile) as exc:
         raise UserError(f"{path}: not a readable checkpoint (truncated or another format: "
                         f"{str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__})") from None
-    if not isinstance(ckpt, dict) or CONFIG_KEY not in (ckpt.get("hyper_parameters") or {}):
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("hyper_parameters"), dict) \
+            or CONFIG_KEY not in ckpt["hyper_parameters"]:
         raise UserError(f"{path}: not a PhysDepth checkpoint (another program's? no {CONFIG_KEY} inside)")
-    state_dict = ckpt.get("state_dict")
-    if not isinstance(state_dict, dict):
+    if not isinstance(ckpt.get("state_dict"), dict):
         raise UserError(f"{path}: PhysDepth checkpoint without a state_dict (corrupted?)")
-    state = {k.removeprefix("model."): v for k, v in state_dict.items() if k.startswith("model.")}
-    return ckpt["hyper_parameters"][CONFIG_KEY], state
+    return ckpt
+
+
+def _model_state(ckpt: dict) -> dict[str, torch.Tensor]:
+    return {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()
+            if isinstance(k, str) and k.startswith("model.")}
+
+
+def _read_lightning(path: Path) -> tuple[dict, dict[str, torch.Tensor]]:
+    ckpt = _load_lightning(path)
+    return ckpt["hyper_parameters"][CONFIG_KEY], _model_state(ckpt)
+
+
+def _config(cfg_dict: Any, path: Path) -> Config:
+    """The file's config, validated (sizes, nesting) before anything is built from it."""
+    try:
+        return config_from_dict(cfg_dict, where=f"{path} (config)")
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    except RecursionError:
+        raise UserError(f"{path} (config): nests too deeply to be a config") from None
+
+
+def _without_weight_files(cfg: Config) -> Config:
+    """The weights come from the checkpoint: never fetch or look for pretrained part files
+    (the encoder's, the PPM's, the depth head's may have moved since training)."""
+    cfg.model.encoder_weights = None
+    cfg.model.ppm_weights = None
+    cfg.model.decoder_weights = None
+    return cfg
+
+
+def check_resume_checkpoint(path: str | Path, cfg: Config) -> None:
+    """Refuse (one-line UserError) a `last.ckpt` that `--resume` could not continue `cfg`
+    from, with the same safe reader as :func:`load_model`, before the run folder is written:
+    code or bomb-like content, not PhysDepth's, a bad config, no training state, or weights
+    that do not fit the run's model."""
+    from .build import build_model
+    path = Path(path)
+    ckpt = _load_lightning(path)
+    _config(ckpt["hyper_parameters"][CONFIG_KEY], path)
+    if not isinstance(ckpt.get("optimizer_states"), list) or not isinstance(ckpt.get("global_step"), int):
+        raise UserError(f"{path}: not a resumable training checkpoint (no optimizer state or step)")
+    model = build_model(_without_weight_files(copy.deepcopy(cfg)))
+    _check_shapes(path, model, _model_state(ckpt), cfg.model.preset)
 
 
 def _check_shapes(path: Path, model: torch.nn.Module, state: dict[str, torch.Tensor], preset: str) -> None:
@@ -109,16 +272,12 @@ def load_model(path: str | Path) -> tuple[torch.nn.Module, Config]:
     from .build import build_model
     path = _resolve(Path(path))
     if path.suffix == ".safetensors":
-        cfg_dict, state = _read_safetensors(path)
+        # the config is validated (sizes, nesting) before a single tensor is loaded
+        cfg = _without_weight_files(_config(_safetensors_config(path), path))
+        state = _safetensors_tensors(path)
     else:
         cfg_dict, state = _read_lightning(path)
-    try:
-        cfg = config_from_dict(cfg_dict, where=f"{path} (config)")
-    except ConfigError as exc:
-        raise UserError(str(exc)) from None
-    # Weights come from this file: never fetch or look for pretrained backbones.
-    cfg.model.encoder_weights = None
-    cfg.model.ppm_weights = None
+        cfg = _without_weight_files(_config(cfg_dict, path))
     model = build_model(cfg)
     _check_shapes(path, model, state, cfg.model.preset)
     model.load_state_dict(state, strict=True)

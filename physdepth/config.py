@@ -6,6 +6,7 @@ read from / written to YAML; unknown keys and wrong types are refused with a one
 from __future__ import annotations
 
 import dataclasses
+import reprlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
@@ -15,6 +16,36 @@ import yaml
 
 class ConfigError(ValueError):
     """A configuration value or file is wrong (the message names it)."""
+
+
+# Sizes a config may ask for. A config also arrives inside weight files (hostile ones too), and
+# these numbers size allocations before anything else can refuse them: 100000x100000 input is a
+# 120 GB tensor. The model pads any H, W to its stride (32), so no multiple is required.
+MAX_IMAGE_SIDE = 8192          # data.height / data.width (KITTI 375x1242, nuScenes 900x1600)
+MAX_BATCH_SIZE = 1024          # data.batch_size
+MAX_CHANNELS = 8192            # model.neck_dim and each of model.decoder_channels (presets: <= 1024)
+MAX_CONFIG_NESTING = 8         # a config is section -> key -> list: 3 levels; deeper is not a config
+MAX_YAML_NODES = 10_000        # values in a config (a full one has ~150), aliases expanded
+MAX_CONFIG_FILE_BYTES = 1 << 20
+MESSAGE_EXCERPT = 200          # longest excerpt of a value or a YAML error quoted in a message
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict, _REPR.maxstring, _REPR.maxother = 3, 8, 8, 60, 60
+
+
+def excerpt(text: str, limit: int = MESSAGE_EXCERPT) -> str:
+    """`text` on one line, cut to `limit` characters (messages must stay one short line)."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def show(value: Any) -> str:
+    """A bounded repr for error messages: an alias-expanded or deeply nested value would
+    otherwise make a message of gigabytes (reprlib cuts depth and length)."""
+    try:
+        return excerpt(_REPR.repr(value), 120)
+    except RecursionError:
+        return "<too deeply nested>"
 
 
 @dataclass
@@ -172,18 +203,18 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
     text = str(typ)
     if isinstance(value, str) and typ is not str and "str" not in text.split("|")[0]:
         try:
-            value = yaml.safe_load(value)
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{where}: cannot parse {value!r}") from exc
+            value = yaml.load(value, Loader=_BoundedLoader)  # noqa: S506 - a SafeLoader
+        except (yaml.YAMLError, ConfigError, RecursionError):
+            raise ConfigError(f"{where}: cannot parse {show(value)}") from None
     if value is None and "None" in text:
         return None
     if typ is bool:
         if isinstance(value, bool):
             return value
-        raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        raise ConfigError(f"{where}: expected true/false, got {show(value)}")
     if typ is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+            raise ConfigError(f"{where}: expected an integer, got {show(value)}")
         return value
     if typ is float:
         if isinstance(value, str):  # YAML 1.1 reads "1e-3" (no dot) as a string
@@ -192,15 +223,15 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
             except ValueError:
                 pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
+            raise ConfigError(f"{where}: expected a number, got {show(value)}")
         return float(value)
     if text.startswith("list"):
         if not isinstance(value, (list, tuple)) or not all(isinstance(v, int) for v in value):
-            raise ConfigError(f"{where}: expected a list of integers, got {value!r}")
+            raise ConfigError(f"{where}: expected a list of integers, got {show(value)}")
         return list(value)
     if typ is str or text.startswith("str"):
         if not isinstance(value, (str, int, float)):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
+            raise ConfigError(f"{where}: expected a string, got {show(value)}")
         return str(value)
     return value
 
@@ -223,18 +254,60 @@ def _update(section: Any, values: dict[str, Any], where: str) -> None:
             continue
         if key not in hints:
             known = ", ".join(hints)
-            raise ConfigError(f"{where}: unknown key {key!r} (known: {known})")
+            raise ConfigError(f"{where}: unknown key {show(key)} (known: {known})")
         value = _coerce(value, hints[key], f"{where}.{key}")
         if (type(section).__name__, key) in _POSITIVE_DEPTHS and not (value > 0 and value < float("inf")):
             raise ConfigError(f"{where}.{key}={value}: depth must be a positive number of metres "
                               "(0 gives log(0) and a division by zero)")
+        _check_size(type(section).__name__, key, value, f"{where}.{key}")
         setattr(section, key, value)
+
+
+# (section class, field) -> (lowest, highest) allowed; a list field bounds each entry.
+_SIZE_BOUNDS: dict[tuple[str, str], tuple[int, int]] = {
+    ("DataConfig", "height"): (1, MAX_IMAGE_SIDE), ("DataConfig", "width"): (1, MAX_IMAGE_SIDE),
+    ("DataConfig", "batch_size"): (1, MAX_BATCH_SIZE),
+    ("ModelConfig", "neck_dim"): (1, MAX_CHANNELS), ("ModelConfig", "decoder_channels"): (1, MAX_CHANNELS),
+}
+
+
+def _check_size(section: str, key: str, value: Any, where: str) -> None:
+    """Refuse sizes outside _SIZE_BOUNDS, wherever a config comes from (file, flag, weights)."""
+    bounds = _SIZE_BOUNDS.get((section, key))
+    if bounds is None:
+        return
+    lo, hi = bounds
+    for v in (value if isinstance(value, list) else [value]):
+        if v < lo:
+            raise ConfigError(f"{where}={show(value)}: must be positive")
+        if v > hi:
+            raise ConfigError(f"{where}={show(value)}: must be at most {hi} (documented bound in "
+                              "physdepth/config.py: larger sizes would allocate without limit)")
+
+
+def _check_structure(data: Any, where: str) -> None:
+    """Refuse a config nested deeper than MAX_CONFIG_NESTING or holding more than
+    MAX_YAML_NODES values, walked without recursion and given up at the first excess: a
+    hostile file may nest 200 000 levels, or share one list a million times (YAML aliases,
+    pickle memo) so that every later walk (validation, repr, asdict) explodes."""
+    count, stack = 0, [(data, 1)]
+    while stack:
+        item, depth = stack.pop()
+        count += 1
+        if count > MAX_YAML_NODES:
+            raise ConfigError(f"{where}: more than {MAX_YAML_NODES} values (a config holds ~150)")
+        if not isinstance(item, (dict, list, tuple)):
+            continue
+        if depth > MAX_CONFIG_NESTING:
+            raise ConfigError(f"{where}: nested more than {MAX_CONFIG_NESTING} levels deep (a config "
+                              "is sections of keys and values)")
+        stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict) else item))
 
 
 def apply_preset(cfg: Config, preset: str) -> Config:
     """Set the model fields of a named preset (refuses unknown names)."""
     if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+        raise ConfigError(f"unknown preset {show(preset)} (known: {', '.join(PRESETS)})")
     cfg.model.preset = preset
     _update(cfg.model, PRESETS[preset], f"preset {preset}")
     return cfg
@@ -244,28 +317,76 @@ def config_from_dict(data: dict[str, Any], where: str = "config") -> Config:
     """Build a Config from a nested dict (as saved in checkpoints or YAML)."""
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a mapping at the top level")
+    _check_structure(data, where)
     cfg = Config()
     model = data.get("model", {}) or {}
     if "preset" in model:
         apply_preset(cfg, str(model["preset"]))
     for name, values in data.items():
         if name not in ("model", "loss", "data", "train"):
-            raise ConfigError(f"{where}: unknown section {name!r} (known: model, loss, data, train)")
+            raise ConfigError(f"{where}: unknown section {show(name)} (known: model, loss, data, train)")
         if not isinstance(values, dict):
             raise ConfigError(f"{where}: section {name!r} must be a mapping")
         _update(getattr(cfg, name), values, f"{where}: {name}")
     return cfg
 
 
+class _BoundedLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a document whose aliases would expand past MAX_YAML_NODES.
+
+    PyYAML shares an aliased node instead of copying it, so a 400-byte "billion laughs" file
+    loads cheaply; what explodes is everything that walks the result (validation, messages,
+    asdict). The composed node graph is counted as if expanded, stopping at the bound, before
+    any Python object is built."""
+
+    _depth = 0
+
+    def compose_node(self, parent, index):  # noqa: D102, ANN001 - PyYAML API
+        # PyYAML composes recursively: stop a deep document here, in microseconds, instead of
+        # at Python's recursion limit (seconds of unwinding, then a RecursionError)
+        self._depth += 1
+        try:
+            if self._depth > MAX_CONFIG_NESTING:
+                raise ConfigError(f"nested more than {MAX_CONFIG_NESTING} levels deep (a config is "
+                                  "sections of keys and values)")
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def compose_document(self):  # noqa: D102 - PyYAML API
+        node = super().compose_document()
+        count, stack = 0, [node]
+        while stack:
+            item = stack.pop()
+            count += 1
+            if count > MAX_YAML_NODES:
+                raise ConfigError(f"more than {MAX_YAML_NODES} values once its aliases (*name) are "
+                                  "expanded (an alias bomb?)")
+            if isinstance(item, yaml.SequenceNode):
+                stack.extend(item.value)
+            elif isinstance(item, yaml.MappingNode):
+                stack.extend(v for pair in item.value for v in pair)
+        return node
+
+
 def load_config(path: str | Path) -> Config:
-    """Read a YAML config file; errors name the file."""
+    """Read a YAML config file; errors name the file and stay one short line."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found")
+    size = path.stat().st_size
+    if size > MAX_CONFIG_FILE_BYTES:
+        raise ConfigError(f"{path}: {size} bytes, too large for a config file "
+                          f"(at most {MAX_CONFIG_FILE_BYTES})")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from exc
+        data = yaml.load(path.read_text(), Loader=_BoundedLoader) or {}  # noqa: S506 - a SafeLoader
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not valid YAML (nested too deeply)") from None
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        first = next((ln for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
+        raise ConfigError(f"{path}: not valid YAML ({excerpt(first)})") from None
     return config_from_dict(data, where=str(path))
 
 

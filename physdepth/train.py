@@ -302,6 +302,14 @@ def keep_earlier_metrics(logs: Path) -> Path | None:
     return part
 
 
+def _weights_only(trainer: L.Trainer) -> dict[str, bool]:
+    """Hardening: ask Lightning for torch.load(weights_only=True) explicitly (torch 2.4/2.5 default
+    to False). Lightning < 2.5 has no such argument; there check_resume_checkpoint has already
+    loaded the same file with weights_only=True, so it holds no code to run."""
+    import inspect
+    return {"weights_only": True} if "weights_only" in inspect.signature(trainer.fit).parameters else {}
+
+
 def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool = True) -> Path:
     """Train (or resume) a run in `run_dir`; returns the path of the final weights
     (`run_dir/model.safetensors`, written by rank 0).
@@ -314,6 +322,11 @@ def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool =
     last = run_dir / "checkpoints" / "last.ckpt"
     if resume and not last.is_file():
         raise UserError(f"--resume: no checkpoint to resume from at {last}")
+    if resume:
+        # Hardening: refuse a bad / crafted last.ckpt with the safe reader of physdepth.checkpoint
+        # before config.yaml or logs/ are written (Lightning would fail later, with a traceback).
+        from .checkpoint import check_resume_checkpoint
+        check_resume_checkpoint(last, cfg)
     from .reproducibility import apply_threads
     apply_threads(cfg.train.threads)  # before any weight exists: init and training share it
     L.seed_everything(cfg.train.seed, workers=True, verbose=False)
@@ -323,7 +336,7 @@ def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool =
     module = PhysDepthModule(cfg.to_dict())
     trainer = make_trainer(cfg, run_dir, progress)
     with keep_fatal_signal_handlers():  # Lightning's teardown would reset faulthandler's
-        trainer.fit(module, ckpt_path=str(last) if resume else None)
+        trainer.fit(module, ckpt_path=str(last) if resume else None, **_weights_only(trainer))
     out = run_dir / "model.safetensors"
     if trainer.is_global_zero:
         save_weights(module.model, cfg, out, extra={"global_step": str(trainer.global_step),

@@ -76,11 +76,11 @@ def validate(cfg: Config) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..train import fit
     from ..io import check_output_dir
     started = time.monotonic()
     cfg = config_from_args(args)
     run_dir = check_output_dir(args.out, "--out")
+    from ..train import fit  # after the cheap checks: importing Lightning takes seconds
     ckpts = run_dir / "checkpoints"
     if not args.resume and ckpts.is_dir() and any(ckpts.iterdir()):
         raise UserError(f"{run_dir}: already holds checkpoints; pass --resume to continue it or choose another --out")

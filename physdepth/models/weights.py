@@ -67,6 +67,8 @@ def load_depth_head_weights(model: nn.Module, path: str | Path) -> None:
     path = Path(path).expanduser()
     if not path.is_file():
         raise UserError(f"{path}: decoder weight file not found")
+    from physdepth.checkpoint import read_safetensors_header
+    read_safetensors_header(path)  # declared sizes checked against the caps before loading
     try:
         saved = load_file(str(path))
     except Exception as exc:  # safetensors raises its own error types for bad files
