@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -17,10 +18,39 @@ from typing import IO, Any
 from .errors import UserError
 
 
+_KINDS = ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+          (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"))
+
+
+def non_regular_kind(path: str | os.PathLike) -> str | None:
+    """What ``path`` is when it exists and is not a regular file ("a folder", "a character
+    device", ...), following symlinks; None when it is a regular file or does not exist.
+
+    ``os.replace`` onto such a target would swap the node itself (a device, a FIFO) for a
+    regular file, or fail half-way (a folder), so writers refuse it up front."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:  # absent (or a dangling symlink, which os.replace just overwrites)
+        return None
+    if stat.S_ISREG(mode):
+        return None
+    if stat.S_ISDIR(mode):
+        return "a folder"
+    return next((kind for test, kind in _KINDS if test(mode)), "not a regular file")
+
+
+def check_regular_target(path: str | os.PathLike, what: str = "") -> None:
+    """Refuse a file destination that exists and is not a regular file (one-line UserError)."""
+    kind = non_regular_kind(path)
+    if kind is not None:
+        label = f"{what} {path}" if what else str(path)
+        raise UserError(f"{label}: is {kind}, expected a regular file path")
+
+
 def _prepare_parent(path: Path) -> None:
-    """Create the destination folder; refuse a destination that is an existing folder."""
-    if path.is_dir():
-        raise UserError(f"{path}: is a folder, expected a file path")
+    """Create the destination folder; refuse a destination that exists but is not a regular
+    file (a folder, a device such as /dev/null, a FIFO)."""
+    check_regular_target(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -44,10 +74,10 @@ def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
 
 def check_output_file(path: str | os.PathLike, what: str = "--out") -> Path:
     """``check_output_dir`` for a file to write: refuses an existing folder at ``path`` and a
-    parent that can never hold it. An existing file at ``path`` may be replaced (atomically)."""
+    parent that can never hold it. An existing regular file at ``path`` may be replaced
+    (atomically); an existing folder, device or FIFO is refused."""
     path = Path(path)
-    if path.is_dir():
-        raise UserError(f"{what} {path}: is a folder, expected a file path")
+    check_regular_target(path, what)
     _probe_folder(path.parent, f"{what} {path}")
     return path
 

@@ -14,6 +14,11 @@ import numpy as np
 from .errors import DataError, UserError
 
 VIDEO_MODES = ("side-by-side", "depth", "none")
+# The still-image formats the project reads (README: PNG, JPEG, BMP, TIFF, WebP; MPO is the
+# multi-picture JPEG many phone cameras write). PIL is only ever asked for these: its other
+# ~40 decoders (EPS runs Ghostscript, for one) are attack surface nobody here needs.
+IMAGE_FORMATS = ("PNG", "JPEG", "MPO", "BMP", "TIFF", "WEBP")
+IMAGE_FORMAT_NAMES = "PNG, JPEG, BMP, TIFF or WebP"
 # EXIF orientation tag values → the numpy operation on an (H, W, C) array that shows the image
 # upright (the same as PIL.ImageOps.exif_transpose).
 _ORIENT = {
@@ -31,18 +36,47 @@ def exif_orientation(path: str | Path) -> int:
     """The EXIF orientation tag of an image file (1 = upright or none)."""
     from PIL import Image
     try:
-        with Image.open(path) as img:
+        with Image.open(path, formats=_registered_formats()) as img:
             return int(img.getexif().get(0x0112, 1) or 1)
     except Exception:  # noqa: BLE001 (no / broken EXIF: upright)
         return 1
 
 
+def check_image_format(path: str | Path) -> None:
+    """Refuse (DataError naming the file) a file that none of IMAGE_FORMATS recognises, before
+    any other PIL decoder sees it. A missing or empty file is left to `load_rgb`'s messages."""
+    from PIL import Image, UnidentifiedImageError
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size == 0:
+        return
+    try:
+        with Image.open(path, formats=_registered_formats()):
+            pass
+    except UnidentifiedImageError:
+        raise DataError(f"{path}: cannot decode image (not a {IMAGE_FORMAT_NAMES} file; other "
+                        "formats are not read)") from None
+    except Image.DecompressionBombError:
+        pass  # load_rgb refuses it with its size message
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise DataError(f"{path}: cannot decode image ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
+
+
+def _registered_formats() -> list[str]:
+    """IMAGE_FORMATS that this PIL build can open. Image.open(formats=...) raises KeyError for a
+    name whose plugin is not registered yet (MPO, WEBP before Image.init()), or not built in."""
+    from PIL import Image
+    Image.init()  # registers every plugin; only the ones named below are ever asked to open
+    return [f for f in IMAGE_FORMATS if f in Image.OPEN]
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """An image file as uint8 RGB (H, W, 3), upright (EXIF orientation applied).
 
-    Decoding, size limits and conversions (grayscale, palette, RGBA, 16-bit) are those of
+    Only IMAGE_FORMATS are read (checked from the content, not the name); decoding, size limits
+    and conversions (grayscale, palette, RGBA, 16-bit) are those of
     `physdepth.data.sample.load_rgb`; an unreadable file raises DataError naming it."""
     from .data.sample import load_rgb
+    check_image_format(path)
     rgb = load_rgb(path)
     op = _ORIENT.get(exif_orientation(path))
     if op is not None:
@@ -80,6 +114,16 @@ def side_by_side(rgb: np.ndarray, depth_rgb: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- video in
+def check_frame_size(path: str | Path, frame: np.ndarray, index: int) -> None:
+    """The still images' pixel limit (physdepth.data.sample.MAX_PIXELS) for one video frame."""
+    from .data import sample
+    h, w = frame.shape[:2]
+    if w * h > sample.MAX_PIXELS:
+        raise UserError(f"{path}: frame {index} is {w}x{h} ({w * h / 1e6:.1f} MP), above the "
+                        f"{sample.MAX_PIXELS / 1e6:g} MP limit (physdepth.data.sample.MAX_PIXELS); "
+                        "downscale the video first")
+
+
 @dataclass
 class VideoInfo:
     frames: int          # as the container reports it (0 when unknown)
@@ -99,6 +143,7 @@ def probe_video(path: str | Path) -> VideoInfo:
         ok, frame = cap.read() if cap.isOpened() else (False, None)
         if not ok:
             raise UserError(f"{path}: cannot decode video (not a video, or a codec OpenCV lacks)")
+        check_frame_size(path, frame, 0)
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
         count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         return VideoInfo(max(count, 0), fps if 0 < fps < 1000 else 25.0, frame.shape[1], frame.shape[0])
@@ -107,7 +152,10 @@ def probe_video(path: str | Path) -> VideoInfo:
 
 
 def iter_video(path: str | Path, every: int = 1) -> Iterator[tuple[int, np.ndarray]]:
-    """(frame index, RGB uint8 frame) for every `every`-th frame, decoded one at a time."""
+    """(frame index, RGB uint8 frame) for every `every`-th frame, decoded one at a time.
+
+    Every decoded frame (skipped ones too: they cost the same memory) is held to the still
+    images' pixel limit before it is yielded: a clip may change resolution after frame 0."""
     import cv2
     path = Path(path)
     cap = cv2.VideoCapture(str(path))
@@ -118,6 +166,7 @@ def iter_video(path: str | Path, every: int = 1) -> Iterator[tuple[int, np.ndarr
     index = 0
     try:
         while ok:
+            check_frame_size(path, frame, index)
             if index % every == 0:
                 yield index, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
             ok, frame = cap.read()
@@ -169,6 +218,12 @@ class DepthVideoWriter:
             return None
         self.writer.release()
         self.writer = None
+        try:
+            from .io import check_regular_target
+            check_regular_target(self.path)  # never swap a device / FIFO for the video
+        except UserError:
+            self.tmp.unlink(missing_ok=True)
+            raise
         os.replace(self.tmp, self.path)
         return self.path
 
@@ -214,6 +269,6 @@ def to_browser_mp4(path: str | Path) -> Path:
     return out
 
 
-__all__ = ["read_image", "exif_orientation", "colorize_fixed", "inverse_depth_range", "side_by_side",
+__all__ = ["read_image", "check_image_format", "check_frame_size", "IMAGE_FORMATS", "exif_orientation", "colorize_fixed", "inverse_depth_range", "side_by_side",
            "probe_video", "iter_video", "DepthVideoWriter", "to_browser_mp4", "VideoInfo",
            "VIDEO_MODES", "DataError"]

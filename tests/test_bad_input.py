@@ -538,7 +538,12 @@ def _no_model_outputs(path: Path) -> list[Path]:
 @pytest.mark.parametrize("case", [pytest.param(c, marks=_no_sys) if "unwritable" in c.id else c
                                   for c in CORPUS], ids=[c.id for c in CORPUS])
 def test_bad_input(case: Case, run_dir, folder_data, tmp_path, capsys):
-    ctx = Ctx(tmp_path, run_dir, folder_data)
+    _run_case(case, Ctx(tmp_path, run_dir, folder_data), capsys)
+
+
+def _run_case(case: Case, ctx: Ctx, capsys) -> None:
+    """Run one corpus case through the CLI and check what every case promises."""
+    tmp_path = ctx.tmp
     argv = case.build(ctx)
     capsys.readouterr()
     rc = main(argv)
@@ -605,3 +610,396 @@ def test_model_b_fills_holes_at_the_study_cap_not_the_network_range(tmp_path, mo
     batch = {"image": torch.rand(2, 3, 64, 128), "depth": depth, "has_depth": torch.tensor([True, True])}
     out = module._network_input(batch)
     assert seen == [50.0, 50.0] and out.shape == (2, 3, 64, 128)
+
+
+# ----------------------------------------------------------------------------- refused before any output
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    """Untrained tiny weights (no training): enough for predict's plumbing."""
+    from physdepth.checkpoint import save_weights
+    from physdepth.config import Config
+    from physdepth.models.physdepth import PhysDepth, model_config
+    torch.manual_seed(0)
+    cfg = Config()
+    cfg.model = model_config("tiny", use_ppm=False)
+    cfg.data.height, cfg.data.width = H, W
+    run = tmp_path_factory.mktemp("tiny") / "run"
+    save_weights(PhysDepth(cfg.model).eval(), cfg, run / "model.safetensors")
+    return run
+
+
+@pytest.mark.parametrize("bad, needle", [
+    ("trunc.png", "cannot decode image"),
+    ("missing.png", "not found"),
+    ("empty.png", "0 bytes"),
+], ids=["truncated", "missing", "zero-bytes"])
+def test_predict_checks_every_input_before_writing_anything(bad, needle, tiny_run, tmp_path, capsys):
+    """`predict good.png BAD --out OUT`: exit 2, one error line naming BAD, and OUT holds no file
+    at all — not even good.png's outputs, although good.png comes first and is readable."""
+    good = tmp_path / "good.png"
+    Image.fromarray(_texture(7)).save(good)
+    bad_path = tmp_path / bad
+    if bad == "trunc.png":
+        _truncated_png(bad_path)
+    elif bad == "empty.png":
+        bad_path.write_bytes(b"")
+    out = tmp_path / "out"
+    capsys.readouterr()
+    rc = main(["predict", "--checkpoint", str(tiny_run), str(good), str(bad_path), "--out", str(out)])
+    _, err = capsys.readouterr()
+    assert rc == 2, err
+    assert "Traceback" not in err
+    errors = [line for line in err.splitlines() if line.startswith("physdepth predict: error:")]
+    assert len(errors) == 1 and bad in errors[0] and needle in errors[0], err
+    assert "good.png" not in errors[0]
+    assert _files_under(out) == [], _files_under(out)
+
+
+def test_predict_writes_every_input_when_all_are_readable(tiny_run, tmp_path, capsys):
+    """The counterpart: the same command with two readable images writes both (so the refusal
+    above is the check, not a predict that writes nothing)."""
+    for name, seed in (("good.png", 7), ("other.png", 8)):
+        Image.fromarray(_texture(seed)).save(tmp_path / name)
+    out = tmp_path / "out"
+    assert main(["predict", "--checkpoint", str(tiny_run), str(tmp_path / "good.png"),
+                 str(tmp_path / "other.png"), "--out", str(out)]) == 0
+    for stem in ("good", "other"):
+        depth = np.load(out / f"{stem}_depth.npy")
+        assert depth.shape == (H, W) and np.isfinite(depth).all() and (depth > 0).all()
+
+
+# ----------------------------------------------------------------------------- hostile files, careless paths
+# Run on `tiny_run` (untrained weights, no training). Every case also checks that nothing was
+# written outside --out, and a refused multi-input case that the good inputs left nothing either.
+def _files_outside_out(ctx: Ctx, inputs: set[str]) -> list[str]:
+    """Files under ctx.tmp that are neither an input the case made nor under ctx.tmp/out."""
+    return sorted(str(p.relative_to(ctx.tmp)) for p in ctx.tmp.rglob("*")
+                  if (p.is_file() or p.is_fifo()) and not p.is_relative_to(ctx.tmp / "out")
+                  and str(p.relative_to(ctx.tmp)) not in inputs)
+
+
+def _dotdot(ctx: Ctx) -> list[str]:
+    (ctx.tmp / "work" / "sub").mkdir(parents=True)
+    Image.fromarray(_texture(5)).save(ctx.tmp / "work" / "a.png")
+    return _predict(ctx, f"{ctx.tmp}/work/sub/..")      # a folder whose own name is ".."
+
+
+def _check_dotdot(ctx: Ctx) -> None:
+    assert _files_outside_out(ctx, {"work/a.png"}) == []
+    _predicted("work/a", (H, W))(ctx)
+
+
+def _same_names(ctx: Ctx) -> list[str]:
+    """`a/imgs b/imgs x.jpg a/imgs/x.png`: four inputs, two pairs of equal names."""
+    for seed, d in enumerate(("a", "b")):
+        (ctx.tmp / d / "imgs").mkdir(parents=True)
+        Image.fromarray(_texture(10 + seed)).save(ctx.tmp / d / "imgs" / "x.png")
+    Image.fromarray(_texture(12)).save(ctx.tmp / "x.jpg", quality=95)
+    return _predict(ctx, ctx.tmp / "a" / "imgs", ctx.tmp / "b" / "imgs", ctx.tmp / "x.jpg",
+                    ctx.tmp / "a" / "imgs" / "x.png")
+
+
+def _check_same_names(ctx: Ctx) -> None:
+    stems = ["imgs/x", "imgs-2/x", "x", "x-2"]
+    depths = [np.load(ctx.tmp / "out" / f"{s}_depth.npy") for s in stems]
+    assert all(d.shape == (H, W) and np.isfinite(d).all() for d in depths)
+    assert not np.array_equal(depths[0], depths[1]) and not np.array_equal(depths[2], depths[3])
+    np.testing.assert_array_equal(depths[0], depths[3])   # a/imgs/x.png twice: the same depth
+    assert sorted(str(p.relative_to(ctx.tmp / "out")) for p in (ctx.tmp / "out").rglob("*_depth.npy")) \
+        == sorted(f"{s}_depth.npy" for s in stems)
+
+
+def _same_stem_in_folder(ctx: Ctx) -> list[str]:
+    d = ctx.tmp / "imgs"
+    d.mkdir()
+    Image.fromarray(_texture(3)).save(d / "y.png")
+    Image.fromarray(_texture(4)).save(d / "y.jpg", quality=95)
+    return _predict(ctx, d)
+
+
+def _check_same_stem_in_folder(ctx: Ctx) -> None:
+    a, b = (np.load(ctx.tmp / "out" / "imgs" / f"{s}_depth.npy") for s in ("y", "y-2"))
+    assert not np.array_equal(a, b)
+
+
+def _huge_video(ctx: Ctx) -> list[str]:
+    """A ~100 KB AVI of one 4100×4000 frame (16.4 MP: a still image this size is refused)."""
+    import cv2
+    clip = ctx.tmp / "huge.avi"
+    vw = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"MJPG"), 5, (4100, 4000))
+    vw.write(np.zeros((4000, 4100, 3), np.uint8))
+    vw.release()
+    assert clip.stat().st_size < 1_000_000
+    return _predict(ctx, ctx.good_png(), clip)
+
+
+def _eps_named_png(ctx: Ctx) -> list[str]:
+    Image.fromarray(_texture(2)).save(ctx.tmp / "eps.png", format="EPS")
+    return _predict(ctx, ctx.good_png(), ctx.tmp / "eps.png")
+
+
+def _gif(ctx: Ctx) -> list[str]:
+    Image.fromarray(_texture(2)).save(ctx.tmp / "anim.gif", format="GIF")
+    return _predict(ctx, ctx.good_png(), ctx.tmp / "anim.gif")
+
+
+def _fifo_json(ctx: Ctx) -> list[str]:
+    os.mkfifo(ctx.tmp / "pipe.json")
+    return ["evaluate", "--checkpoint", str(ctx.run), "--data", f"folder:{ctx.folder_data}",
+            "--json", str(ctx.tmp / "pipe.json"), "--no-progress", *SIZE]
+
+
+def _check_fifo_kept(ctx: Ctx) -> None:
+    assert (ctx.tmp / "pipe.json").is_fifo()
+
+
+def _char_device(path: Path) -> Path:
+    """A character device node like /dev/null (1, 3) at `path`. The tests never aim at the real
+    /dev/null: a regression would replace the machine's /dev/null by a regular file."""
+    import stat
+    try:
+        os.mknod(path, stat.S_IFCHR | 0o666, os.makedev(1, 3))
+    except (PermissionError, AttributeError, OSError) as exc:
+        pytest.skip(f"cannot make a device node here ({exc})")
+    return path
+
+
+def _dev_null_json(ctx: Ctx) -> list[str]:
+    return ["evaluate", "--checkpoint", str(ctx.run), "--data", f"folder:{ctx.folder_data}",
+            "--json", str(_char_device(ctx.tmp / "null")), "--no-progress", *SIZE]
+
+
+def _check_dev_null_kept(ctx: Ctx) -> None:
+    assert (ctx.tmp / "null").is_char_device()
+
+
+def _fifo_in_out(ctx: Ctx) -> list[str]:
+    """A FIFO where predict's good.png would write good_depth.npy: refused before any output."""
+    (ctx.tmp / "out").mkdir()
+    os.mkfifo(ctx.tmp / "out" / "good_depth.npy")
+    return _predict(ctx, ctx.good_png())
+
+
+def _check_only_fifo_in_out(ctx: Ctx) -> None:
+    assert [p.name for p in (ctx.tmp / "out").iterdir()] == ["good_depth.npy"]
+    assert (ctx.tmp / "out" / "good_depth.npy").is_fifo()
+
+
+_no_fifo = pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs os.mkfifo")
+
+HOSTILE_CASES = [
+    Case("predict-input-dotdot", "path", _dotdot, 0, ("work/sub/.. ->", "out/work/"), check=_check_dotdot,
+         behaviour="outputs named after the folder '..' resolves to, inside --out"),
+    Case("predict-inputs-with-equal-names", "path", _same_names, 0,
+         ("wrote 4 frame(s)", "imgs -> ", "/out/imgs-2/", "x.png -> ", "/out/x-2_depth.png"),
+         check=_check_same_names, behaviour="disambiguated (-2), mapping printed"),
+    Case("predict-equal-stems-in-a-folder", "path", _same_stem_in_folder, 0, ("y.png -> ", "imgs/y-2_depth.png"),
+         check=_check_same_stem_in_folder, behaviour="disambiguated (-2), mapping printed"),
+    Case("predict-intrinsics-nan", "intrinsics",
+         lambda c: _predict(c, c.good_png(), extra=("--ply", "--intrinsics", "nan,nan,30,20")), 2,
+         ("--intrinsics", "'nan,nan,30,20'", "finite")),
+    Case("predict-intrinsics-inf-centre", "intrinsics",
+         lambda c: _predict(c, c.good_png(), extra=("--ply", "--intrinsics", "80,80,inf,20")), 2,
+         ("--intrinsics", "'80,80,inf,20'", "finite")),
+    Case("predict-video-huge-frames", "video", _huge_video, 2, ("huge.avi", "4100x4000", "MP limit")),
+    Case("predict-eps-named-png", "image", _eps_named_png, 2, ("eps.png", "cannot decode image", "not a PNG, JPEG")),
+    Case("predict-gif", "image", _gif, 2, ("anim.gif", "not a PNG, JPEG")),
+    Case("evaluate-json-dev-null", "output", _dev_null_json, 2, ("null", "character device"),
+         check=_check_dev_null_kept),
+    Case("evaluate-json-fifo", "output", _fifo_json, 2, ("pipe.json", "FIFO"), check=_check_fifo_kept),
+    Case("predict-fifo-in-the-way", "output", _fifo_in_out, 2, ("good_depth.npy", "FIFO"),
+         check=_check_only_fifo_in_out),
+]
+
+
+def _hostile_marks(case: Case):
+    marks = [_no_fifo] if "fifo" in case.id else []
+    return pytest.param(case, marks=marks, id=case.id)
+
+
+@pytest.mark.parametrize("case", [_hostile_marks(c) for c in HOSTILE_CASES])
+def test_hostile_input(case: Case, tiny_run, folder_data, tmp_path, capsys):
+    """Hostile files and careless paths: handled as documented or refused with one line; a
+    refusal leaves no file under --out (nor anywhere else), also not for the good inputs."""
+    ctx = Ctx(tmp_path, tiny_run, folder_data)
+    _run_case(case, ctx, capsys)
+    if case.expect == 2 and case.check is None:
+        made = {"good.png", "huge.avi", "eps.png", "anim.gif", "null"}
+        assert _files_outside_out(ctx, made) == [] and _files_under(tmp_path / "out") == []
+
+
+def _cli(argv: list[str], capsys) -> tuple[int, str, str]:
+    capsys.readouterr()
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.mark.parametrize("arg", [".", ".."])
+def test_predict_dot_and_dotdot_write_only_under_out(arg, tiny_run, tmp_path, monkeypatch, capsys):
+    """`predict . --out out` and `predict .. --out out`, relative: the outputs are named after the
+    folder the argument resolves to and stay under out/ (before: `..` wrote into the working
+    folder's parent, `.` at the file-system root)."""
+    imgs = tmp_path / "shots"
+    (imgs / "cwd").mkdir(parents=True)
+    Image.fromarray(_texture(6)).save(imgs / "p.png")
+    cwd = imgs if arg == "." else imgs / "cwd"
+    monkeypatch.chdir(cwd)
+    rc, out, err = _cli(["predict", "--checkpoint", str(tiny_run), arg, "--out", "out"], capsys)
+    assert rc == 0, err
+    written = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file())
+    prefix = str((cwd / "out" / "shots").relative_to(tmp_path))
+    assert written == sorted(["shots/p.png", *(f"{prefix}/p{s}" for s in
+                                               ("_depth.png", "_depth.npy", "_depth16.png"))]), written
+    assert f"{arg} -> out/shots/" in out
+
+
+def _fake_capture(sizes: list[tuple[int, int]]):
+    """A cv2.VideoCapture stand-in whose frames have the given (h, w): a clip that changes
+    resolution after its first frames (what real containers allow)."""
+    class Capture:
+        def __init__(self, _path: str):
+            self.frames = [np.full((h, w, 3), 90, np.uint8) for h, w in sizes]
+
+        def isOpened(self) -> bool:
+            return True
+
+        def read(self):
+            return (True, self.frames.pop(0)) if self.frames else (False, None)
+
+        def get(self, prop: int) -> float:
+            return 10.0 if prop == 5 else float(len(sizes)) if prop == 7 else 0.0   # FPS, FRAME_COUNT
+
+        def release(self) -> None:
+            pass
+    return Capture
+
+
+def test_video_pixel_limit_is_checked_on_every_frame(tiny_run, tmp_path, monkeypatch, capsys):
+    """Frames 0–2 are small, frame 3 is 4100×4000: refused naming the clip and the frame, and
+    nothing is written — not the first frames' outputs, not the good image given before."""
+    import cv2
+    monkeypatch.setattr(cv2, "VideoCapture", _fake_capture([(H, W)] * 3 + [(4000, 4100)]))
+    clip = tmp_path / "clip.mp4"
+    clip.write_bytes(b"stand-in")                      # the fake capture ignores the content
+    good = tmp_path / "good.png"
+    Image.fromarray(_texture(7)).save(good)
+    rc, _, err = _cli(["predict", "--checkpoint", str(tiny_run), str(good), str(clip),
+                       "--out", str(tmp_path / "out")], capsys)
+    assert rc == 2, err
+    errors = [ln for ln in err.splitlines() if ln.startswith("physdepth predict: error:")]
+    assert len(errors) == 1 and "clip.mp4: frame 3 is 4100x4000" in errors[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.mp4", "good.png"]   # no out/, no staging
+
+
+def test_video_under_the_limit_with_the_fake_capture_is_written(tiny_run, tmp_path, monkeypatch, capsys):
+    """The counterpart of the test above: the same small frames without the big one are written."""
+    import cv2
+    monkeypatch.setattr(cv2, "VideoCapture", _fake_capture([(H, W)] * 3))
+    clip = tmp_path / "clip.mp4"
+    clip.write_bytes(b"stand-in")
+    rc, out, err = _cli(["predict", "--checkpoint", str(tiny_run), str(clip), "--out", str(tmp_path / "out"),
+                         "--video-out", "none"], capsys)
+    assert rc == 0, err
+    assert sorted(p.name for p in (tmp_path / "out" / "clip").glob("*_depth.npy")) == \
+        [f"{i:06d}_depth.npy" for i in range(3)]
+
+
+@pytest.mark.parametrize("kind", ["dev-null", "fifo", "folder"])
+def test_atomic_writer_refuses_non_regular_targets(kind, tmp_path):
+    """physdepth.io's one atomic writer never replaces a device, FIFO or folder by a file."""
+    from physdepth.errors import UserError
+    from physdepth.io import atomic_open, write_json_atomic
+    if kind == "dev-null":
+        target, word = _char_device(tmp_path / "null"), "character device"
+    elif kind == "fifo":
+        target, word = tmp_path / "p.json", "FIFO"
+        os.mkfifo(target)
+    else:
+        target, word = tmp_path / "d.json", "folder"
+        target.mkdir()
+    with pytest.raises(UserError, match=word):
+        write_json_atomic(target, {"a": 1})
+    with pytest.raises(UserError, match=word):
+        with atomic_open(target) as fh:
+            fh.write("x")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [target.name] and not target.is_file()
+    regular = tmp_path / "ok.json"
+    write_json_atomic(regular, {"a": 1})
+    assert json.loads(regular.read_text()) == {"a": 1}
+
+
+def test_study_refuses_a_fifo_result_file_before_loading_models(tmp_path, capsys):
+    out = tmp_path / "study"
+    out.mkdir()
+    os.mkfifo(out / "study.json")
+    rc, _, err = _cli(["study", "--model", "no_such_module_xyz:fn", "--data", "synth:night",
+                       "--out", str(out), "--no-progress"], capsys)
+    assert rc == 2 and "study.json: is a FIFO" in err and "no_such_module" not in err, err
+    assert [p.name for p in out.iterdir()] == ["study.json"] and (out / "study.json").is_fifo()
+
+
+def test_model_dcp_leaves_sys_path_alone(tmp_path, monkeypatch):
+    """`--model dcp` next to a matplotlib.py: the working folder is not put on sys.path at all
+    (before: first), so a file there named like a library never runs."""
+    import sys
+
+    from physdepth.commands.study import import_callable
+    (tmp_path / "matplotlib.py").write_text("raise SystemExit('the working folder matplotlib ran')\n")
+    monkeypatch.chdir(tmp_path)
+    path = [p for p in sys.path if p not in ("", str(tmp_path))]
+    monkeypatch.setattr(sys, "path", list(path))
+    model = import_callable("dcp")
+    assert callable(model) and sys.path == path
+
+
+def test_user_module_finds_the_working_folder_after_installed_modules(tmp_path, monkeypatch):
+    """`--model mymod:fn`: mymod is found in the working folder, which goes at the END of sys.path:
+    a file there named like a standard module (colorsys.py) does not shadow it."""
+    import sys
+
+    from physdepth.commands.study import import_callable
+    (tmp_path / "colorsys.py").write_text(f"open({str(tmp_path / 'MARKER')!r}, 'w').close()\n")
+    (tmp_path / "mymod_hostile_test.py").write_text(
+        "import colorsys\n\ndef fn(images):\n    return images[:, :1] * 0 + 5.0\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    monkeypatch.delitem(sys.modules, "colorsys", raising=False)
+    monkeypatch.delitem(sys.modules, "mymod_hostile_test", raising=False)
+    fn = import_callable("mymod_hostile_test:fn")
+    assert callable(fn) and sys.path[-1] == str(tmp_path)
+    assert not (tmp_path / "MARKER").exists()
+    assert Path(sys.modules["colorsys"].__file__).parent != tmp_path
+
+
+@pytest.mark.parametrize("command", ["study", "evaluate"])
+def test_model_help_says_it_runs_code(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    assert "IMPORTS AND RUNS" in " ".join(capsys.readouterr().out.split())
+
+
+def test_eps_is_refused_without_running_ghostscript(tmp_path, monkeypatch):
+    """An EPS (any name) is refused by the format check; PIL's EPS decoder, which runs
+    Ghostscript, is never reached."""
+    from PIL import EpsImagePlugin
+
+    from physdepth.errors import DataError
+    from physdepth.video import read_image
+    calls = []
+    monkeypatch.setattr(EpsImagePlugin, "Ghostscript", lambda *a, **k: calls.append(a))
+    for name in ("pic.eps", "pic.jpg"):
+        Image.fromarray(_texture(2)).save(tmp_path / name, format="EPS")
+        with pytest.raises(DataError, match=f"{name}: cannot decode image \\(not a PNG, JPEG, BMP, TIFF or WebP"):
+            read_image(tmp_path / name)
+    assert calls == []
+
+
+@pytest.mark.parametrize("fmt", ["PNG", "JPEG", "BMP", "TIFF", "WEBP"])
+def test_documented_formats_are_read(fmt, tmp_path):
+    from physdepth.video import read_image
+    path = tmp_path / f"img.{fmt.lower()}"
+    Image.fromarray(_texture(2)).save(path, format=fmt)
+    rgb = read_image(path)
+    assert rgb.shape == (H, W, 3) and rgb.dtype == np.uint8 and rgb.std() > 10

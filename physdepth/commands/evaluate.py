@@ -32,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", help="run directory, .safetensors, .ckpt or .onnx")
     p.add_argument("--model", metavar="MODULE:CALLABLE",
                    help="instead of a checkpoint: a Python callable images -> depth (as in "
-                        "`physdepth study`), or `dcp`, the training-free dark-channel-prior depth")
+                        "`physdepth study`; this IMPORTS AND RUNS the named code: name only code "
+                        "you trust), or `dcp`, the training-free dark-channel-prior depth")
     add_protocol_arguments(p)
     p.add_argument("--json", default=None, help="also write the result (protocol included) to FILE")
     p.add_argument("--batch-size", type=int, default=4, help="images per forward pass (default 4)")

@@ -20,7 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="exported ONNX model (repeatable)")
     p.add_argument("--model", action="append", default=[], metavar="MODULE:CALLABLE",
                    help="a Python callable images (B,3,H,W) in [0,1] -> depth (B,1,H,W) metres, "
-                        "from a file (path/to/file.py:fn) or a module (pkg.mod:fn); a class is "
+                        "from a file (path/to/file.py:fn) or a module (pkg.mod:fn, also looked "
+                        "up in the working folder, after installed modules). This IMPORTS AND "
+                        "RUNS the named code: name only code you trust. A class is "
                         "instantiated without arguments; `dcp` is the built-in training-free "
                         "dark-channel-prior depth (repeatable)")
     add_protocol_arguments(p)
@@ -41,11 +43,12 @@ BUILTIN_MODELS = {"dcp": "physdepth.physics:DarkChannelPrior"}
 def import_callable(spec: str) -> Any:
     """`path/to/file.py:name`, `package.module:name` or a built-in name (BUILTIN_MODELS) → the
     callable (a class is instantiated)."""
+    builtin = spec in BUILTIN_MODELS
     spec = BUILTIN_MODELS.get(spec, spec)
     module_part, sep, attr = spec.rpartition(":")
     if not sep or not module_part or not attr:
         raise UserError(f"--model {spec!r}: expected MODULE:CALLABLE (e.g. mymodels.py:predict)")
-    module = _import_module(module_part, spec)
+    module = _import_module(module_part, spec, user=not builtin)
     obj: Any = module
     for part in attr.split("."):
         if not hasattr(obj, part):
@@ -61,9 +64,17 @@ def import_callable(spec: str) -> Any:
     return obj
 
 
-def _import_module(module_part: str, spec: str) -> Any:
+def _import_module(module_part: str, spec: str, user: bool = True) -> Any:
+    """Import `module_part` (a .py file or a dotted module name) and return the module.
+
+    A built-in name (``user=False``) is imported as is: sys.path is left alone, so a file in the
+    working folder named like a library (matplotlib.py, torch.py) is never run. Only for a
+    user's dotted module is the working folder put on sys.path — at the end, so installed
+    packages still win over a same-named file there."""
     path = Path(module_part)
     try:
+        if not user:
+            return importlib.import_module(module_part)
         if path.suffix == ".py" or path.is_file():
             if not path.is_file():
                 raise UserError(f"--model {spec!r}: file {path} not found")
@@ -75,8 +86,9 @@ def _import_module(module_part: str, spec: str) -> Any:
             sys.modules[name] = module
             mod_spec.loader.exec_module(module)
             return module
-        if "" not in sys.path and str(Path.cwd()) not in sys.path:
-            sys.path.insert(0, str(Path.cwd()))  # like `python -m`: modules in the working folder
+        cwd = str(Path.cwd())
+        if "" not in sys.path and cwd not in sys.path:
+            sys.path.append(cwd)  # user modules in the working folder, after installed ones
         return importlib.import_module(module_part)
     except UserError:
         raise
@@ -113,7 +125,10 @@ def run(args: argparse.Namespace) -> int:
     from ..io import atomic_path, check_output_dir, write_json_atomic
     from ..study import (DEFAULT_BETAS, attenuation_study, format_study, parse_airlight,
                          parse_betas, plot_study)
+    from ..io import check_regular_target
     check_output_dir(args.out, "--out")  # before any model loads
+    for name in ("study.json", "study.png"):  # os.replace would swap a device / FIFO for a file
+        check_regular_target(Path(args.out) / name, "--out")
 
     betas = parse_betas(args.betas) if args.betas is not None else list(DEFAULT_BETAS)
     airlight = parse_airlight(args.airlight)
