@@ -29,6 +29,10 @@ _LOG = {"file": None}
 _SIGNALS = {"before": None}
 
 
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def _worker() -> str:
     return os.environ.get("PYTEST_XDIST_WORKER", "main")
 
@@ -51,6 +55,11 @@ def pytest_configure(config: pytest.Config) -> None:
     root.mkdir(parents=True, exist_ok=True)
     # Named by process too: two suites run at once in one checkout must not share a file.
     _LOG["file"] = open(root / f"tests-{_worker()}-{os.getpid()}.log", "w", buffering=1)  # noqa: SIM115
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1:
+        # The cores shared out among the workers: two workers of two threads each on two cores
+        # spin against each other (a test took 150 s instead of 30).
+        torch.set_num_threads(max(1, _cores() // workers))
     _log(f"pid {os.getpid()} torch {torch.__version__} threads {torch.get_num_threads()}")
     _arm_faulthandler()
 
@@ -58,8 +67,7 @@ def pytest_configure(config: pytest.Config) -> None:
 @pytest.hookimpl(optionalhook=True)
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     """`-n auto`: one worker per core, at most 4 (each worker holds torch, ORT and OpenVINO)."""
-    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-                      else os.cpu_count() or 1))
+    return max(1, min(4, _cores()))
 
 
 @pytest.hookimpl(tryfirst=True)
