@@ -291,7 +291,7 @@ def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: 
 
 def was_resumed(run_dir: Path) -> bool:
     """Whether the run's last training launch continued from a checkpoint (Lightning says so in
-    train.log). The training continues exactly (tests/test_kill_resume.py); what a break cost
+    train.log). The training continues exactly (tests/test_determinism.py); what a break cost
     runs trained before `keep_earlier_metrics` existed is the learning curve logged before it."""
     log = run_dir / "train.log"
     return log.is_file() and "Restored all states from the checkpoint" in log.read_text(errors="replace")

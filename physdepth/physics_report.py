@@ -93,7 +93,7 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
     lines = ["Values are the mean over seeds ± the half-width of the 95 % t-interval (sample std, "
              "ddof = 1); one value: one seed. Test abs_rel with median scaling, 48 test images a split. "
              "A seed marked * resumed from a checkpoint after a break; training continues exactly "
-             "(tests/test_kill_resume.py), but in the runs made so far the curve logged before the break was lost. "
+             "(tests/test_determinism.py), but in the runs made so far the curve logged before the break was lost. "
              "A Δ marked † pairs runs scored by different code versions (or one with no recorded version): "
              "not a like-for-like pair.", ""]
     for cond, by_label in rows.items():
