@@ -25,7 +25,25 @@ def test_train_writes_weights_metrics_and_predictions(run_dir):
     assert (run_dir / "checkpoints" / "last.ckpt").is_file()
     assert (run_dir / "config.yaml").is_file()
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    assert 0 < metrics["mean"]["abs_rel"] < 10
+    # The test metrics are Monodepth2's, computed here in NumPy from the saved model's own
+    # predictions on the same test images, under the protocol the file names.
+    import torch.nn.functional as F
+
+    from numpy_reference import reference_metrics
+    from physdepth.data.registry import build_dataset
+    from physdepth.inference import load
+    proto, predictor = metrics["protocol"], load(run_dir)
+    dataset = build_dataset("synth:night", "test", 64, 128, with_sources=False, num_samples=2)
+    assert metrics["count"] == len(metrics["per_image"]) == 2
+    for i, row in enumerate(metrics["per_image"]):
+        sample = dataset[i]
+        gt = sample["depth"][0].numpy()
+        pred = F.interpolate(predictor(sample["image"][None]), size=gt.shape, mode="bilinear",
+                             align_corners=False)[0, 0].numpy()
+        ref = reference_metrics(pred, gt, proto["min_depth"], proto["max_depth"], proto.get("crop"))
+        assert row["name"] == sample["name"]
+        assert row["abs_rel"] == pytest.approx(ref["abs_rel"], rel=1e-4)
+        assert row["a1"] == pytest.approx(ref["a1"], abs=1e-6)
     assert list((run_dir / "predictions").glob("*.png"))
     assert (run_dir / "logs" / "metrics.csv").is_file()
     # Validation logs the spread of its depth maps (what the collapse warning reads).
