@@ -53,7 +53,11 @@ class DepthOnly(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         h, w = images.shape[-2:]
-        pad_h, pad_w = (STRIDE - h % STRIDE) % STRIDE, (STRIDE - w % STRIDE) % STRIDE
+        # Round up with floor division, not `(STRIDE - h % STRIDE) % STRIDE`: the exporter carries
+        # every later size as an expression in h, and nested Mod makes the dynamic-shape
+        # export ~2x slower (92 s against 51 s for the test model).
+        pad_h = (h + STRIDE - 1) // STRIDE * STRIDE - h
+        pad_w = (w + STRIDE - 1) // STRIDE * STRIDE - w
         padded = F.pad(images, (0, pad_w, 0, pad_h), mode="replicate")
         return self.model(padded).depth[..., :h, :w]
 

@@ -1,10 +1,18 @@
 """The ablation runner end to end at a toy budget: rows train, score, resume and report."""
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import subprocess
+import sys
 
+import numpy as np
 import pytest
+import torch
 import yaml
+
+import physdepth.ablate as ablate
 
 from physdepth.ablate import (ROWS, Budget, format_report, paired_deltas, run_ablation, select,
                               learning_curve, train_command, was_resumed)
@@ -12,6 +20,58 @@ from physdepth.errors import UserError
 
 TOY = Budget(steps=2, height=32, width=96, batch_size=2, sequences=2, frames=5, eval_images=2,
              study_images=2, seeds=(0, 1))
+
+
+_REAL_RUN = subprocess.run
+ROWS_ARG = "night:main:base,night:blds:Model B (augment-only)"
+SMALL_DATA = dict(batch_size=2, sequences=2, frames=5, eval_images=2, study_images=2, workers=0,
+                  extra=("train.threads=1",))
+
+
+def _train_in_this_process(cmd, stdout=None, stderr=None, env=None, **_):
+    """Stands in for ablate's `subprocess.run` of a training: the same `physdepth train` command
+    line through the CLI in this process, without paying a fresh interpreter's ~7 s of imports
+    per run (the command line itself is checked in test_train_command_...)."""
+    import contextlib
+
+    from physdepth.cli import main
+    if cmd[:3] != [sys.executable, "-m", "physdepth"]:      # e.g. git, for the code version
+        return _REAL_RUN(cmd, stdout=stdout, stderr=stderr, env=env, **_)
+    assert cmd[3] == "train", cmd
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stdout):
+        code = main(cmd[3:])
+    return subprocess.CompletedProcess(cmd, code)
+
+
+def _no_training(cmd, *args, **kwargs):
+    if cmd[:3] == [sys.executable, "-m", "physdepth"]:
+        raise AssertionError(f"trained again: {cmd}")
+    return _REAL_RUN(cmd, *args, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def ablated(tmp_path_factory):
+    """One `physdepth ablate` through the CLI at a toy budget: base at seeds 0 and 1 (the main
+    table repeats over seeds), Model B at seed 0, two steps each. The CLI has no flags for the
+    rendered data size, so Budget's data defaults are shrunk here. Returns (out, the Budget the
+    CLI built, results, printed stdout)."""
+    import functools
+
+    from physdepth.cli import main
+    tmp = tmp_path_factory.mktemp("ablate")
+    out = tmp / "abl"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ablate, "Budget", functools.partial(ablate.Budget, **SMALL_DATA))
+        mp.setattr(ablate.subprocess, "run", _train_in_this_process)
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            code = main(["ablate", "--out", str(out), "--rows", ROWS_ARG, "--seeds", "0,1",
+                         "--steps", "2", "--height", "32", "--width", "96",
+                         "--report", str(tmp / "report.md")])
+    assert code == 0, buf.getvalue()
+    budget = Budget(steps=2, height=32, width=96, seeds=(0, 1), **SMALL_DATA)
+    results = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*/result.json"))]
+    return out, budget, results, buf.getvalue()
 
 
 def test_every_paper_table_has_rows_and_rows_differ() -> None:
@@ -38,42 +98,87 @@ def test_every_paper_table_has_rows_and_rows_differ() -> None:
         select("main,nope")
 
 
-def test_run_ablation_trains_scores_resumes_and_reports(tmp_path, monkeypatch) -> None:
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    rows = [r for r in select("main") if r.condition == "night" and r.label == "base"]
-    results = run_ablation(tmp_path, rows, TOY, jobs=1)
-    assert [r["seed"] for r in results] == [0, 1]        # the main table repeats over seeds
+def test_run_ablation_trains_scores_resumes_and_reports(ablated, monkeypatch) -> None:
+    out, budget, results, _ = ablated
+    base = [r for r in results if r["label"] == "base"]
+    assert sorted(r["seed"] for r in base) == [0, 1]        # the main table repeats over seeds
+    model_b = [r for r in results if r["label"] != "base"]
+    assert [r["seed"] for r in model_b] == [0]               # other tables run the first seed only
     for res in results:
         assert set(res) >= {"val", "test", "study", "train_seconds"}
-        assert 0 < res["test"]["abs_rel"] < 10 and -1 <= res["study"]["score"] <= 1
         assert res["resumed"] is False                    # trained in one go
         # the code version: this checkout's commit (None only outside a git checkout)
         assert res["code"] is None or len(res["code"]["commit"]) == 40
-    saved = json.loads((tmp_path / "ablation.json").read_text())
-    assert saved["constant"]["night"]["abs_rel"] > 0
+    saved = json.loads((out / "ablation.json").read_text())
     # Every row trains the budget's preset (tiny), whatever `physdepth train` defaults to.
-    configs = sorted(tmp_path.rglob("config.yaml"))
-    assert len(configs) == 2
+    configs = sorted((out / "runs").rglob("config.yaml"))
+    assert len(configs) == 3
     for cfg_file in configs:
         model = yaml.safe_load(cfg_file.read_text())["model"]
         assert (model["preset"], model["encoder"]) == ("tiny", "resnet18"), cfg_file
     # A second call finds every result on disk and trains nothing.
-    mtimes = [p.stat().st_mtime for p in sorted(tmp_path.rglob("result.json"))]
-    assert run_ablation(tmp_path, rows, TOY, jobs=1) == results
-    assert [p.stat().st_mtime for p in sorted(tmp_path.rglob("result.json"))] == mtimes
+    rows = [r for r in select("main") if r.condition == "night" and r.label == "base"]
+    monkeypatch.setattr(ablate.subprocess, "run", _no_training)
+    mtimes = [p.stat().st_mtime for p in sorted(out.rglob("result.json"))]
+    again = run_ablation(out, rows, budget, jobs=1)
+    assert again == base
+    assert [p.stat().st_mtime for p in sorted(out.rglob("result.json"))] == mtimes
     # A run trained by a call that stopped before scoring is scored without training again; its
     # train time is the training's own (config written at the start, weights at the end).
-    first = sorted(tmp_path.rglob("result.json"))[0]
-    first.unlink()
-    rescored = run_ablation(tmp_path, rows, TOY, jobs=1)
-    assert [r["test"] for r in rescored] == [r["test"] for r in results]
-    run = first.parent
-    again = next(r for r in rescored if f"-s{r['seed']}" == run.name[-3:])
-    assert again["train_seconds"] == pytest.approx(
+    run = out / "runs" / "night-main-base-s1"
+    (run / "result.json").unlink()
+    rescored = run_ablation(out, rows, budget, jobs=1)
+    assert [r["test"] for r in rescored] == [r["test"] for r in base]
+    redone = next(r for r in rescored if r["seed"] == 1)
+    assert redone["train_seconds"] == pytest.approx(
         (run / "model.safetensors").stat().st_mtime - (run / "config.yaml").stat().st_mtime, abs=0.2)
-    assert again["train_seconds"] > 0
-    report = format_report(results, TOY, saved["constant"])
+    assert redone["train_seconds"] > 0
+    report = format_report(results, budget, saved["constant"])
     assert "| base | 2 |" in report and " ± " in report and "constant depth (reference)" in report
+
+
+def test_scores_match_an_independent_computation(ablated) -> None:
+    """A run's test AbsRel is Monodepth2's metric computed here in NumPy from its saved model, and
+    its study score is the mean over images of Pearson(beta, AbsRel) recomputed here from images
+    attenuated in NumPy (t = exp(-beta D), I' = I t + A (1 - t)); the constant map scores worse."""
+    import torch.nn.functional as F
+
+    from numpy_reference import reference_metrics
+    from physdepth.data.folder import FolderDataset
+    from physdepth.inference import load
+    from physdepth.study import DEFAULT_AIRLIGHT, DEFAULT_BETAS
+    out, budget, results, _ = ablated
+    res = next(r for r in results if r["label"] == "base" and r["seed"] == 0)
+    predictor = load(out / "runs" / "night-main-base-s0")
+    ds = FolderDataset(out / "data" / "night-96x32", "test", budget.height, budget.width,
+                       with_sources=False)
+
+    def predict(image: np.ndarray, gt: np.ndarray) -> np.ndarray:
+        x = torch.from_numpy(image).float()[None]
+        pred = predictor(x)
+        return F.interpolate(pred, size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
+
+    refs, rhos = [], []
+    for i in range(budget.eval_images):
+        sample = ds[i]
+        image, gt = sample["image"].numpy().astype(np.float64), sample["depth"][0].numpy()
+        refs.append(reference_metrics(predict(image.astype(np.float32), gt), gt, 1e-3, 80.0, None))
+    for i in range(budget.study_images):
+        sample = ds[i]
+        image, gt = sample["image"].numpy().astype(np.float64), sample["depth"][0].numpy()
+        assert gt.shape == image.shape[1:]
+        far = np.where(np.isfinite(gt) & (gt > 0), gt, 80.0)       # holes (sky) are far
+        air = np.asarray(DEFAULT_AIRLIGHT)[:, None, None]
+        errs = []
+        for beta in DEFAULT_BETAS:
+            t = np.exp(-beta * far)[None]
+            hazy = (image * t + air * (1 - t)).astype(np.float32)
+            errs.append(reference_metrics(predict(hazy, gt), gt, 1e-3, 80.0, None)["abs_rel"])
+        rhos.append(np.corrcoef(DEFAULT_BETAS, errs)[0, 1])
+    assert res["test"]["abs_rel"] == pytest.approx(np.mean([r["abs_rel"] for r in refs]), rel=1e-4)
+    assert res["study"]["score"] == pytest.approx(float(np.mean(rhos)), abs=1e-4)
+    saved = json.loads((out / "ablation.json").read_text())
+    assert saved["constant"]["night"]["abs_rel"] > 0
 
 
 def test_train_command_carries_the_budgets_device_precision_and_resume(tmp_path) -> None:
@@ -120,34 +225,21 @@ def test_paired_deltas_match_rows_by_seed() -> None:
     assert paired_deltas({"PhysDepth": rows["PhysDepth"]}) == {}
 
 
-@pytest.mark.slow
-def test_ablate_command_two_rows_through_the_cli(tmp_path, monkeypatch, capsys) -> None:
-    """`physdepth ablate --rows A,B --seeds S --report FILE`: two rows, one step each. The CLI has
-    no flags for the rendered data size, so Budget's data defaults are shrunk to TOY's here; the
-    steps, size, rows, seeds and report go through the command line."""
-    import functools
-
-    import physdepth.ablate as ablate
+def test_ablate_command_two_rows_through_the_cli(ablated, capsys) -> None:
+    """`physdepth ablate --rows A,B --seeds S --report FILE` (the fixture's run): the steps,
+    size, rows, seeds and report go through the command line."""
     from physdepth.cli import main
-
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    monkeypatch.setattr(ablate, "Budget", functools.partial(
-        ablate.Budget, batch_size=2, sequences=2, frames=5, eval_images=2, study_images=2))
-    out, report = tmp_path / "abl", tmp_path / "report.md"
-    rows = "night:main:base,night:blds:Model B (augment-only)"
-    assert main(["ablate", "--out", str(out), "--rows", rows, "--seeds", "3", "--steps", "1",
-                 "--height", "32", "--width", "96", "--report", str(report)]) == 0
-    printed = capsys.readouterr().out
-    text = report.read_text()
+    out, _, results, printed = ablated
+    text = (out.parent / "report.md").read_text()
     assert text.strip() in printed                                   # the report is what was printed
-    assert "Budget: 1 steps, batch 2, 96×32" in text
-    assert "| base | 1 |" in text and "| Model B (augment-only) | 1 |" in text
-    results = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*/result.json"))]
-    assert sorted(r["row"] for r in results) == sorted(rows.split(","))
-    assert {r["seed"] for r in results} == {3}                        # --seeds reached the runs
-    assert all(p.name.endswith("-s3") for p in (out / "runs").iterdir())
-    for r in results:
-        assert 0 < r["test"]["abs_rel"] < 10 and f"{r['test']['abs_rel']:.3f}"[:4] in text
+    assert "Budget: 2 steps, batch 2, 96×32" in text
+    assert "| base | 2 |" in text and "| Model B (augment-only) | 1 |" in text
+    assert sorted({r["row"] for r in results}) == sorted(ROWS_ARG.split(","))
+    assert {r["seed"] for r in results} == {0, 1}                     # --seeds reached the runs
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [
+        "night-blds-model-b--augment-only-s0", "night-main-base-s0", "night-main-base-s1"]
+    model_b = next(r for r in results if r["label"] != "base")
+    assert f"{model_b['test']['abs_rel']:.3f}"[:4] in text
     with pytest.raises(SystemExit):                                  # argparse refuses a bad option
         main(["ablate", "--steps", "one"])
     assert main(["ablate", "--out", str(out), "--seeds", "x"]) == 2  # one-line refusal
