@@ -54,7 +54,10 @@ class ModelConfig:
 
     preset: str = "lite"                       # the default: see PRESETS
     encoder: str = "mobilenetv4_conv_small"    # timm model name of the base encoder
-    encoder_weights: str | None = None         # local .safetensors/.pth file, never a hub
+    # A local .safetensors/.pth file, or "timm": timm's pretrained weights of the encoder from the
+    # Hugging Face hub (downloaded once into its cache; HF_HUB_OFFLINE=1: the cache only). Only
+    # this explicit value reaches the network.
+    encoder_weights: str | None = None
     decoder_weights: str | None = None         # local .safetensors of the depth decoder (physdepth pretrain)
     neck_dim: int = 192                        # UniDepth-style neck width (1024 in paper presets)
     decoder_channels: list[int] = field(default_factory=lambda: [16, 24, 48, 64, 96])
@@ -64,7 +67,7 @@ class ModelConfig:
     use_ppm: bool = True                       # False: the base MDE model alone
     input_channels: str = "RGB"                # channels the base network sees (others zeroed): R, G, RG, ...
     ppm_encoder: str = "convnext_atto"
-    ppm_weights: str | None = None
+    ppm_weights: str | None = None             # as encoder_weights, for the PPM's ConvNeXt ("timm" too)
     ppm_channels: str = "R"                    # R, G, B, RG, RB, GB, RGB
     ppm_resolution: str = "half"               # full | half: the ConvNeXt on the 2x2-pooled red channel
     ppm_input: str = "fr"                      # "fr": learned f(R) (identity at init); "r": raw R

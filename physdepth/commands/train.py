@@ -80,6 +80,10 @@ def run(args: argparse.Namespace) -> int:
     started = time.monotonic()
     cfg = config_from_args(args)
     run_dir = check_output_dir(args.out, "--out")
+    # model.*_weights=timm: download once (or find in the cache) now, so that offline without a
+    # cache the run is refused before its folder is written.
+    from ..models.encoders import fetch_hub_weights
+    fetch_hub_weights(cfg.model)
     from ..train import fit  # after the cheap checks: importing Lightning takes seconds
     ckpts = run_dir / "checkpoints"
     if not args.resume and ckpts.is_dir() and any(ckpts.iterdir()):

@@ -10,14 +10,18 @@ turns into the stride-32 bottleneck (its native stride is 16 for a ViT-*/16, 32 
   convolution up to strides 4 / 8 / 16, or a strided convolution down).
 * Hierarchical CNNs (ConvNeXt, ResNet, ...) use timm's ``features_only`` pyramid.
 
-Weights never come from a hub: ``pretrained=False`` unless a LOCAL weight file is named, which is
-loaded through timm's own adapter (classifier dropped, input channels adapted).
+Weights are random (``pretrained=False``) unless a LOCAL weight file is named, or ``timm``
+(:data:`HUB_WEIGHTS`, the explicit opt-in): timm's pretrained weights of that model from the
+Hugging Face hub, downloaded once by huggingface_hub into its cache (``HF_HUB_CACHE`` /
+``HF_HOME``) and read from there afterwards, nothing fetched under ``HF_HUB_OFFLINE=1``. Either
+file is loaded through timm's own adapter (classifier dropped, input channels adapted).
 """
 from __future__ import annotations
 
 import contextlib
 import logging
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +34,10 @@ from physdepth.errors import UserError
 
 # Module names of timm's plain (single-scale) vision transformers.
 _VIT_MODULES = ("timm.models.vision_transformer", "timm.models.deit")
+
+# The value of model.encoder_weights / model.ppm_weights that asks for timm's pretrained weights
+# from the Hugging Face hub (a local file named "timm" is ./timm).
+HUB_WEIGHTS = "timm"
 
 
 def pad_to_multiple(x: torch.Tensor, multiple: int = 32) -> tuple[torch.Tensor, tuple[int, int]]:
@@ -58,12 +66,93 @@ def is_classifier_key(name: str, key: str) -> bool:
     return any(key == h or key.startswith(h + ".") for h in heads)
 
 
-def create_timm(name: str, weights: str | None = None, **kwargs: Any) -> nn.Module:
-    """Create a timm model, random-initialised or from a LOCAL weight file.
+def _env_flag(name: str) -> bool:
+    return os.environ.get(name, "").strip().upper() in {"1", "ON", "YES", "TRUE"}
+
+
+def hub_offline() -> bool:
+    """Whether the Hugging Face hub is off limits: ``HF_HUB_OFFLINE`` (or ``TRANSFORMERS_OFFLINE``)
+    read now, as well as at huggingface_hub's import (it reads the variable only then)."""
+    from huggingface_hub import constants
+    return _env_flag("HF_HUB_OFFLINE") or _env_flag("TRANSFORMERS_OFFLINE") or bool(constants.HF_HUB_OFFLINE)
+
+
+def hub_cache_dir() -> Path:
+    """The Hugging Face hub cache, resolved now as huggingface_hub resolves it at import:
+    ``HF_HUB_CACHE``, else ``HUGGINGFACE_HUB_CACHE``, else ``HF_HOME``/hub, else
+    ``XDG_CACHE_HOME``/huggingface/hub, else ~/.cache/huggingface/hub."""
+    env = os.environ
+    folder = env.get("HF_HUB_CACHE") or env.get("HUGGINGFACE_HUB_CACHE")
+    if not folder:
+        home = env.get("HF_HOME") or os.path.join(
+            env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "huggingface")
+        folder = os.path.join(home, "hub")
+    return Path(os.path.expandvars(os.path.expanduser(folder)))
+
+
+def hub_weights_file(name: str, option: str = "model.encoder_weights") -> Path:
+    """The local path of timm's pretrained weights of ``name`` (``resnet18``, or with a tag:
+    ``resnet18.a1_in1k``) in the Hugging Face cache, downloaded there first if missing.
+
+    The repository is the one timm's pretrained config names (``timm/resnet18.a1_in1k``); only
+    its safetensors file is used (no pickle from the network). With ``HF_HUB_OFFLINE=1`` only the
+    cache is read. ``option`` names the config key in messages.
+
+    Raises:
+        UserError: timm has no hub weights for ``name``; not cached and the hub is offline or
+            unreachable (one line naming the local-file alternative); any other hub error.
+    """
+    if not timm.is_model(name):
+        raise UserError(f"unknown timm model {name!r} (see timm.list_models())")
+    local = f"give a local file: {option}=PATH.safetensors"
+    cfg = timm.models.get_pretrained_cfg(name)
+    if cfg is None or not cfg.hf_hub_id:
+        raise UserError(f"{option}=timm: timm has no Hugging Face hub weights for {name}; {local}")
+    repo, _, revision = cfg.hf_hub_id.partition("@")
+    filename = cfg.hf_hub_filename or "model.safetensors"
+    if not filename.endswith(".safetensors"):
+        raise UserError(f"{option}=timm: the hub weights of {name} ({repo}/{filename}) are not a "
+                        f"safetensors file; {local}")
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import LocalEntryNotFoundError, OfflineModeIsEnabled
+    cache, offline = hub_cache_dir(), hub_offline()
+    try:
+        path = hf_hub_download(repo, filename, revision=revision or None, cache_dir=str(cache),
+                               local_files_only=offline, library_name="timm",
+                               library_version=timm.__version__)
+    except (LocalEntryNotFoundError, OfflineModeIsEnabled):
+        state = "offline (HF_HUB_OFFLINE=1)" if offline else "unreachable"
+        raise UserError(f"{option}=timm: the pretrained weights of {name} ({repo}) are not in the "
+                        f"Hugging Face cache ({cache}) and the hub is {state}; download them once "
+                        f"with network, or {local}") from None
+    except Exception as exc:  # noqa: BLE001 - hub / HTTP errors of many types: one line each
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise UserError(f"{option}=timm: cannot get the pretrained weights of {name} ({repo}/"
+                        f"{filename}) from the Hugging Face hub ({first[:160]}); {local}") from None
+    return Path(path)
+
+
+def fetch_hub_weights(model_cfg: Any) -> list[Path]:
+    """Fetch now (or find in the cache) the hub weights that a ``ModelConfig`` asks for with
+    ``model.encoder_weights=timm`` / ``model.ppm_weights=timm``, so that a command refuses
+    before it writes anything. Returns the local files."""
+    # The shipped host (model.host=resnet18) is named by its timm model.
+    wanted = [(model_cfg.host or model_cfg.encoder, "model.encoder_weights", model_cfg.encoder_weights),
+              (model_cfg.ppm_encoder, "model.ppm_weights", model_cfg.ppm_weights if model_cfg.use_ppm else None)]
+    return [hub_weights_file(name, option) for name, option, value in wanted if value == HUB_WEIGHTS]
+
+
+def create_timm(name: str, weights: str | None = None, *, option: str = "model.encoder_weights",
+                channels: list[int] | None = None, **kwargs: Any) -> nn.Module:
+    """Create a timm model, random-initialised, from a LOCAL weight file, or from timm's hub
+    weights (``weights="timm"``, see :func:`hub_weights_file`).
 
     Args:
         name: timm model name.
-        weights: path of a .safetensors / .pth state dict, or None for random weights.
+        weights: path of a .safetensors / .pth state dict, ``"timm"``, or None for random weights.
+        option: the config key that named ``weights`` (for messages).
+        channels: the RGB indices the model's input holds when ``in_chans`` < 3 (the PPM's
+            channel set): a 3-channel stem is adapted to exactly those channels.
         **kwargs: passed to ``timm.create_model`` (e.g. ``in_chans``, ``features_only``).
 
     Raises:
@@ -73,23 +162,51 @@ def create_timm(name: str, weights: str | None = None, **kwargs: Any) -> nn.Modu
         raise UserError(f"unknown timm model {name!r} (see timm.list_models())")
     if weights is None:
         return timm.create_model(name, pretrained=False, **kwargs)
-    path = Path(weights).expanduser()
-    # Checked here: timm would otherwise fall back to the hub (offline: a confusing message).
-    if not path.is_file():
-        raise UserError(f"{path}: weight file for {name} not found")
+    if weights == HUB_WEIGHTS:
+        path = hub_weights_file(name, option)
+        label = f"{option}=timm ({path})"
+    else:
+        path = Path(weights).expanduser()
+        label = str(path)
+        # Checked here: timm would otherwise fall back to the hub (offline: a confusing message).
+        if not path.is_file():
+            raise UserError(f"{path}: weight file for {name} not found")
     try:
         with _missing_keys_log() as missing:
             model = timm.create_model(name, pretrained=True,
                                       pretrained_cfg_overlay=dict(file=str(path)), **kwargs)
     except (RuntimeError, ValueError, KeyError, OSError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(f"{path}: cannot load weights into {name} ({first[:200]})") from exc
+        raise UserError(f"{label}: cannot load weights into {name} ({first[:200]})") from exc
     # A dropped / re-initialised classifier is expected; any other missing tensor is not.
     missing = [k for k in missing if not is_classifier_key(name, k)]
     if missing:
-        raise UserError(f"{path}: not weights of {name} ({len(missing)} tensors missing, e.g. "
+        raise UserError(f"{label}: not weights of {name} ({len(missing)} tensors missing, e.g. "
                         f"{', '.join(missing[:3])})")
+    _stem_to_channels(model, name, path, channels)
     return model
+
+
+def _stem_to_channels(model: nn.Module, name: str, path: Path, channels: list[int] | None) -> None:
+    """timm adapts a 3-channel stem to one input channel by summing its kernels (right for any
+    single channel) and to two by keeping the first two kernels, R and G, times 1.5: for the
+    sets R+B and G+B give the stem the kernels of the channels its input holds, times 1.5."""
+    if channels is None or len(channels) != 2 or list(channels) == [0, 1]:
+        return
+    convs = timm.models.get_pretrained_cfg_value(name, "first_conv") or ()
+    state = None
+    for conv in (convs,) if isinstance(convs, str) else convs:
+        for module_name in (conv, conv.replace(".", "_", 1)):     # features_only flattens stem.0
+            try:
+                module = model.get_submodule(module_name)
+            except AttributeError:
+                continue
+            state = timm.models.load_state_dict(str(path)) if state is None else state
+            source = state.get(f"{conv}.weight")
+            if source is not None and source.dim() == 4 and source.shape[1] == 3:
+                with torch.no_grad():
+                    module.weight.copy_(source[:, list(channels)] * (3 / len(channels)))
+            break
 
 
 class _MissingKeys(logging.Handler):

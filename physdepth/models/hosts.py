@@ -173,7 +173,8 @@ class Monodepth2ResNet18(nn.Module):
         min_depth, max_depth: depth range (depth = 1 / (alpha*sigmoid + beta)).
         num_scales: depth outputs at strides 1 .. 2^(num_scales-1) (1..4).
         pretrained_weights: LOCAL timm/torchvision ``resnet18`` state dict (.safetensors/.pth),
-            or None for random weights; never downloaded.
+            ``"timm"`` (timm's ImageNet weights from the Hugging Face hub, downloaded once into
+            its cache), or None for random weights.
         extra_channels: {stride: channels} of extra skip features the decoder accepts from the
             start (the same as calling :meth:`enable_extra_skips` later).
 

@@ -109,8 +109,9 @@ def create_model(preset: str = DEFAULT_PRESET, **overrides: Any) -> PhysDepth:
     convnext-t, midas) and
     ModelConfig field overrides, e.g. ``create_model("tiny", use_ppm=False)``; no name: the default preset.
 
-    Weights are random unless ``encoder_weights`` / ``ppm_weights`` name LOCAL files. The
-    ``midas`` preset is the MiDaS-style backbone (ViT-B/16 at 384, the family of MiDaS'
-    DPT-hybrid/large encoders); its MiDaS weights must also come from a local file.
+    Weights are random unless ``encoder_weights`` / ``ppm_weights`` name LOCAL files or
+    ``"timm"`` (timm's pretrained weights from the Hugging Face hub, downloaded once into its
+    cache). The ``midas`` preset is the MiDaS-style backbone (ViT-B/16 at 384, the family of
+    MiDaS' DPT-hybrid/large encoders); its MiDaS weights must come from a local file.
     """
     return PhysDepth(model_config(preset, **overrides))

@@ -123,8 +123,10 @@ class PhysicalPriorModule(nn.Module):
 
     Args:
         encoder: timm ConvNeXt name (``convnext_atto``, ``convnext_tiny``, ...).
-        weights: local weight file for the ConvNeXt (RGB weights adapt to fewer channels:
-            timm sums the stem kernels for one channel), or None.
+        weights: local weight file for the ConvNeXt, ``"timm"`` (timm's pretrained weights from
+            the Hugging Face hub, cached), or None. RGB weights adapt to fewer channels: timm
+            sums the stem kernels for one channel; two channels get their own two kernels
+            x 1.5 (``create_timm(channels=...)``).
         channels: input channel set, one of R, G, B, RG, RB, GB, RGB.
         input_mode: "fr" (learned f(R), identity at init) or "r" (raw R).
         fr_head: "local" (tone curve + 5×5 residual) or "wide" (head on stride-8 features).
@@ -155,8 +157,9 @@ class PhysicalPriorModule(nn.Module):
         self.resolution = resolution
         self.input_stride = 2 if resolution == "half" else 1
         stages = (0, 1, 2) if resolution == "half" else (1, 2, 3)
-        self.backbone = create_timm(encoder, weights, features_only=True, out_indices=stages,
-                                    in_chans=len(self.index))
+        self.backbone = create_timm(encoder, weights, option="model.ppm_weights",
+                                    channels=self.index, features_only=True,
+                                    out_indices=stages, in_chans=len(self.index))
         strides = [s * self.input_stride for s in self.backbone.feature_info.reduction()]
         if strides != [8, 16, 32]:
             raise UserError(f"ppm_encoder={encoder!r} at {resolution} resolution: its stages "
