@@ -42,7 +42,7 @@ INPUT_NAME, OUTPUT_NAME = "images", "depth"
 class DepthOnly(nn.Module):
     """Wraps a PhysDepth model so the graph maps images to depth only.
 
-    Padding to a multiple of 32 happens here, arithmetically (pad by (32 - H % 32) % 32, which is
+    Padding to a multiple of 32 happens here, arithmetically (pad by ceil(H / 32) * 32 - H, which is
     0 for multiples), so the exported graph has no data-dependent branch: the model's own
     ``if ph or pw`` padding would be traced for the example size only and break other sizes.
     """

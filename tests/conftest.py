@@ -70,6 +70,20 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     return max(1, min(4, _cores()))
 
 
+# The slowest files, slowest first (CPU seconds on a quiet 2-core machine, roughly). xdist
+# hands out whole files in collection order (pyproject turns off its default order, by number
+# of tests, which put these last); starting with the longest keeps both workers busy to the end
+# instead of one finishing a 90 s file alone. Only the order changes, never what runs.
+SLOWEST_FILES = ("test_determinism.py", "test_export.py", "test_plugin.py", "test_ablate.py",
+                 "test_models.py", "test_physical_prior.py", "test_ddp.py", "test_bad_input.py",
+                 "test_overfit.py", "test_reader_cli.py", "test_cli.py", "test_demo_browser.py")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(SLOWEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))   # stable within a file
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_logstart(nodeid: str, location) -> None:
     _log(f"START {nodeid}")
