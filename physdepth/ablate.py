@@ -405,13 +405,22 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
             (run_dir / "error.log").write_text(traceback.format_exc())
             failure = {"row": row.key, "seed": seed, "error": f"{type(err).__name__}: {err}",
                        "log": str(run_dir / "error.log")}
-            print(f"  FAILED {row.key} seed {seed}: {failure['error']} (traceback: {failure['log']})",
-                  flush=True)
+            say(f"  FAILED {row.key} seed {seed}: {failure['error']} (traceback: {failure['log']})")
             return failure
-        print(f"  done {row.key} seed {seed}: test abs_rel {res['test']['abs_rel']:.4f} "
-              f"({time.time() - t:.0f} s)", flush=True)
+        say(f"  done {row.key} seed {seed}: test abs_rel {res['test']['abs_rel']:.4f} "
+            f"({time.time() - t:.0f} s)")
         return res
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
+
+    def say(line: str) -> None:
+        """One finished run: its line above the bar (flushed: a log shows it now), one tick."""
+        bar.write(line)
+        sys.stdout.flush()
+        bar.update(1)
+    from tqdm.auto import tqdm
+    # The trainings run with --no-progress: this bar counts them (with its ETA); the lines
+    # above it name each one as it finishes.
+    with tqdm(total=len(tasks), desc="ablation", unit="run") as bar, \
+            ThreadPoolExecutor(max_workers=jobs) as pool:
         outcomes = list(pool.map(one, tasks))
     results = [r for r in outcomes if "error" not in r]
     failures = [r for r in outcomes if "error" in r]

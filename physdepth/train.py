@@ -267,6 +267,36 @@ def _callbacks(cfg: Config, run_dir: Path, progress: bool) -> list:
     return callbacks
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (AVX512-BF16 or AMX), as torch's CPU kernels see
+    it, else from the /proc/cpuinfo flags avx512_bf16 / amx_bf16."""
+    probes = [getattr(torch.cpu, n, None) for n in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    if any(p is not None and p() for p in probes):
+        return True
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+_BF16_WARNED = False
+
+
+def warn_if_slow_bf16(precision: str, accelerator: str) -> bool:
+    """Warn (once a process) when a bf16 precision runs on a CPU without native bf16: emulated,
+    a training step measured 9.5x slower than fp32 on this project's 2-core CPU."""
+    global _BF16_WARNED
+    on_cpu = accelerator == "cpu" or (accelerator == "auto" and not torch.cuda.is_available())
+    if _BF16_WARNED or "bf16" not in str(precision) or not on_cpu or cpu_has_native_bf16():
+        return False
+    _BF16_WARNED = True
+    log.warning("train.precision=%s on a CPU without native bf16 (no avx512_bf16 / amx_bf16 flag): "
+                "emulated bf16 trained 9.5x slower than fp32 here; use --precision 32-true on this "
+                "machine (bf16 pays on a GPU or an AVX512-BF16 / AMX CPU)", precision)
+    return True
+
+
 def make_trainer(cfg: Config, run_dir: Path, progress: bool = True) -> L.Trainer:
     """A Lightning Trainer from the config: strategy / devices / nodes go straight through."""
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
@@ -278,6 +308,7 @@ def make_trainer(cfg: Config, run_dir: Path, progress: bool = True) -> L.Trainer
     # "warn": torch.use_deterministic_algorithms(True, warn_only=True). Every op of a CPU run
     # here has a deterministic kernel (a strict run trains), so it only matters on CUDA.
     deterministic: Any = "warn" if t.deterministic else False
+    warn_if_slow_bf16(t.precision, t.accelerator)
     return L.Trainer(
         max_steps=t.max_steps, max_epochs=-1, accelerator=t.accelerator, devices=devices,
         strategy=t.strategy, num_nodes=t.num_nodes, precision=t.precision,

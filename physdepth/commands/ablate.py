@@ -69,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         with atomic_open(Path(args.report)) as f:
             f.write(report)
+    print(f"wrote {Path(args.out) / 'ablation.json'} and {len(results)} finished run(s) under "
+          f"{Path(args.out) / 'runs'}/" + (f" and the report {args.report}" if args.report else ""))
     if failed is not None:
         print(f"physdepth ablate: error: {failed}", file=sys.stderr)
         return 1

@@ -3,6 +3,9 @@ against PyTorch; the file runs with ONNX Runtime or OpenVINO (`predict --runtime
 from __future__ import annotations
 
 import argparse
+import contextlib
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 from ..errors import UserError
@@ -30,6 +33,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "bench/bench_runtime.py")
     p.add_argument("--calibration-frames", type=int, default=8,
                    help="synthetic frames that calibrate --quantize int8 (default 8)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
+
+
+@contextlib.contextmanager
+def elapsed_bar(desc: str, enabled: bool = True) -> Iterator[None]:
+    """A tqdm line ticking the elapsed time once a second while a step without steps of its own
+    runs (tracing, the ONNX exporter, the parity check, int8 calibration: a minute or more on
+    a CPU), so that a long export is visibly alive."""
+    from tqdm.auto import tqdm
+    bar = tqdm(total=None, desc=desc, bar_format="{desc}: {elapsed}", disable=not enabled)
+    stop = threading.Event()
+
+    def tick() -> None:
+        while not stop.wait(1.0):
+            bar.refresh()
+    ticker = threading.Thread(target=tick, name="export-progress", daemon=True)
+    ticker.start()
+    done = False
+    try:
+        yield
+        done = True
+    finally:
+        stop.set()
+        ticker.join()
+        bar.leave = done        # a refusal's one-line message stands alone on a terminal
+        bar.close()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,13 +88,17 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"{' '.join(ignored)}: an existing .onnx keeps its own size and graph "
                             "(export again from the checkpoint to change them)")
         from ..quantize import quantize_onnx
-        report = quantize_onnx(source, args.out, mode=args.quantize,
-                               calibration_frames=args.calibration_frames)
+        with elapsed_bar(f"quantizing {source.name} ({args.quantize}: calibration, parity check)",
+                         not args.no_progress):
+            report = quantize_onnx(source, args.out, mode=args.quantize,
+                                   calibration_frames=args.calibration_frames)
     else:
-        report = export_onnx(args.checkpoint, args.out, args.height, args.width,
-                             dynamic=not args.static, opset=args.opset,
-                             optimize=not args.no_optimize, quantize=args.quantize,
-                             calibration_frames=args.calibration_frames)
+        steps = "trace, ONNX export, parity check" + (f", {args.quantize} calibration" if args.quantize else "")
+        with elapsed_bar(f"exporting {source} to {Path(args.out).name} ({steps})", not args.no_progress):
+            report = export_onnx(args.checkpoint, args.out, args.height, args.width,
+                                 dynamic=not args.static, opset=args.opset,
+                                 optimize=not args.no_optimize, quantize=args.quantize,
+                                 calibration_frames=args.calibration_frames)
     print(report)
     print(f"use it like a checkpoint: physdepth predict --checkpoint {report.path} IMAGE --out DIR"
           " [--runtime openvino]")

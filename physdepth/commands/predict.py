@@ -371,6 +371,9 @@ def _run_inputs(args: argparse.Namespace, predictor, plan: list[_Input], videos:
     writer = _Writer(args, predictor, stage)
     skipped: list[str] = []
     mp4s: list[tuple[Path, int]] = []
+    # Images named one by one (a shell glob) share one bar; folders and videos have their own.
+    singles = sum(entry.kind == "image" for entry in plan)
+    images_bar = tqdm(total=singles, desc="images", unit="image", disable=None) if singles > 1 else _NoBar()
     for entry in plan:
         path = Path(entry.item)
         if entry.kind == "folder":
@@ -392,10 +395,14 @@ def _run_inputs(args: argparse.Namespace, predictor, plan: list[_Input], videos:
                         writer.run_stream(frames, bar, video)
                     mp4s.append((rel, video.count))
         else:
-            writer.run_stream([(entry.name, read_image(path))], _NoBar())
+            writer.run_stream([(entry.name, read_image(path))], images_bar)
+    images_bar.close()
     return writer, skipped, mp4s
 
 
 class _NoBar:
     def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
         pass

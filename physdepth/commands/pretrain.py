@@ -40,4 +40,5 @@ def run(args: argparse.Namespace) -> int:
           f"PPM (red) {b['ppm']:.3f} → {a['ppm']:.3f}")
     from ..pretrain import pretrained_overrides
     print("start a run from it with: " + " ".join(pretrained_overrides(args.out)))
+    print(f"wrote {', '.join(summary['files'].values())} and pretrain.json to {args.out}/")
     return 0
