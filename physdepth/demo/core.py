@@ -4,10 +4,17 @@ depth video. Every function here is plain Python / NumPy and is tested without a
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import os
+import re
+import shutil
 import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -24,6 +31,15 @@ SAMPLE_SIZE = (192, 640)          # (H, W) of the built-in samples (KITTI-like a
 MAX_UPLOAD_BYTES = 40 * 1024**2   # images
 MAX_VIDEO_BYTES = 200 * 1024**2
 MAX_VIDEO_FRAMES = 300            # the demo's video panel: the first N frames of a clip
+MAX_VIDEO_PIXELS = 4096 * 2160    # the video panel's per-frame limit ("4K"), every frame
+DEFAULT_QUEUE_SIZE = 8            # events waiting at once; more get gradio's "busy, try again"
+DEFAULT_SESSION_MINUTES = 60.0    # a session's folder is removed this long after its last use
+# What the demo accepts, by name and by content (both must agree). SVG, HTML and the like are
+# refused: a file the server keeps is a file it may serve back.
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".jpe", ".jfif", ".mpo", ".bmp", ".tif", ".tiff", ".webp")
+VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm")
+IMAGE_NAMES = "PNG, JPEG, BMP, TIFF or WebP"
+VIDEO_NAMES = "MP4, MOV, AVI, MKV or WebM"
 BETA_MAX = 0.05                   # /m, the fog slider's range (the study's default levels)
 DEFAULT_AIRLIGHT = "#1a1a1a"      # ≈ 0.1 grey: the study's dark night airlight
 PROTOCOL = "AbsRel, median-scaled, 0.001–80 m (as `physdepth study`)"
@@ -117,20 +133,78 @@ def sample(condition: str, size: tuple[int, int] = SAMPLE_SIZE, index: int = 0) 
     return Source(rgb, depth, f"synthetic {condition} (test split, index {index})", f"sample:{condition}:{index}")
 
 
-def load_upload(path: str | os.PathLike | None, max_bytes: int = MAX_UPLOAD_BYTES) -> Source:
-    """An uploaded image file, upright (EXIF), as a Source without ground truth; any problem is a
-    UserError with a message for the page (never an exception from a decoder)."""
-    from ..video import read_image
+def sniff(path: str | os.PathLike) -> str | None:
+    """"image" or "video" from a file's first bytes (its magic number), None for anything else.
+    Only the formats the demo reads are recognised; nothing is decoded."""
+    with open(path, "rb") as fh:
+        head = fh.read(16)
+    if head.startswith((b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"BM", b"II*\x00", b"MM\x00*")):
+        return "image"
+    if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+        return "image"
+    if head[:4] == b"RIFF" and head[8:12] == b"AVI ":
+        return "video"
+    if head.startswith(b"\x1a\x45\xdf\xa3"):                      # EBML: Matroska / WebM
+        return "video"
+    if head[4:8] in (b"ftyp", b"moov", b"mdat", b"wide", b"free", b"skip"):   # ISO-BMFF / QuickTime
+        return "video"
+    return None
+
+
+def check_upload(path: str | os.PathLike | None, kind: str, max_bytes: int) -> tuple[Path, str, int]:
+    """Refuse an upload for the `kind` ("image" or "video") panel before anything decodes it:
+    missing, empty, over `max_bytes`, a name that is not one of the kind's formats, or content
+    (magic bytes) of another kind. Returns (path, the name to show, size); UserError naming the
+    file (never the server's folder) otherwise."""
+    suffixes, names = (IMAGE_SUFFIXES, IMAGE_NAMES) if kind == "image" else (VIDEO_SUFFIXES, VIDEO_NAMES)
     if path is None:
-        raise UserError("no file uploaded")
+        raise UserError("no file uploaded" if kind == "image" else "no video uploaded")
     path = Path(path)
     shown = _display_name(path)
     if not path.is_file():
         raise UserError(f"{shown}: upload not found (try again)")
     size = path.stat().st_size
+    if size == 0:
+        raise UserError(f"{shown}: the file is empty")
     if size > max_bytes:
-        raise UserError(f"{shown}: file is {size / 1e6:.1f} MB, above the demo's {max_bytes / 1e6:.0f} MB "
-                        "limit for images")
+        raise UserError(f"{shown}: file is {size_text(size)}, above the demo's {size_text(max_bytes)} "
+                        f"limit for {kind}s")
+    if path.suffix.lower() not in suffixes:
+        raise UserError(f"{shown}: not a {names} file (by its name); the demo refuses other files")
+    found = sniff(path)
+    if found != kind:
+        if found is not None:
+            raise UserError(f"{shown}: this is {'an image' if found == 'image' else 'a video'}, not a "
+                            f"{kind}: use the {'Image' if found == 'image' else 'Video'} tab")
+        raise UserError(f"{shown}: cannot decode {kind} (its content is not {names})")
+    return path, shown, size
+
+
+def size_text(n: int) -> str:
+    """Bytes for a message: "40 MB", "1.5 MB", "900 bytes" (MB = 2**20 bytes, as the limits)."""
+    if n < 100_000:
+        return f"{n} bytes"
+    return f"{n / 2**20:.1f}".removesuffix(".0") + " MB"
+
+
+def upload_refusal(path: str | os.PathLike, image_bytes: int = MAX_UPLOAD_BYTES,
+                   video_bytes: int = MAX_VIDEO_BYTES) -> str | None:
+    """Why the server refuses a just-uploaded file (any panel: the kind comes from its name), or
+    None when it is an image or video within its limit."""
+    kind = "video" if Path(path).suffix.lower() in VIDEO_SUFFIXES else "image"
+    try:
+        check_upload(path, kind, image_bytes if kind == "image" else video_bytes)
+    except UserError as exc:
+        return str(exc)
+    return None
+
+
+def load_upload(path: str | os.PathLike | None, max_bytes: int = MAX_UPLOAD_BYTES) -> Source:
+    """An uploaded image file, upright (EXIF), as a Source without ground truth; any problem is a
+    UserError with a message for the page (never an exception from a decoder). Name, size and
+    content type are checked (`check_upload`) before the decoder sees the file."""
+    from ..video import read_image
+    path, shown, size = check_upload(path, "image", max_bytes)
     try:
         rgb = read_image(path)
     except DataError as exc:
@@ -344,45 +418,219 @@ def fog_lab(source: Source, beta: float, airlight, models: list[DemoModel],
 
 # --------------------------------------------------------------------------- video panel
 def depth_video(path: str | os.PathLike, model: DemoModel, out_dir: str | os.PathLike,
-                max_frames: int = MAX_VIDEO_FRAMES, progress=None, max_bytes: int = MAX_VIDEO_BYTES) -> tuple[Path, Path, int]:
+                max_frames: int = MAX_VIDEO_FRAMES, progress=None, max_bytes: int = MAX_VIDEO_BYTES,
+                max_pixels: int = MAX_VIDEO_PIXELS) -> tuple[Path, Path, int]:
     """RGB | depth side-by-side MP4 of (the first `max_frames` frames of) a clip, streamed frame by
     frame. Returns (browser-playable MP4 — H.264 when an ffmpeg binary is available, else the
     OpenCV file —, the OpenCV 'mp4v' file, frames written). `progress(fraction, text)` is called
-    after every frame."""
+    after every frame. Every frame (not only the first: a clip may change resolution) is held to
+    `max_pixels` before the model sees it; a refused clip leaves no output file."""
     from ..video import DepthVideoWriter, iter_video, probe_video, to_browser_mp4
-    if path is None:
-        raise UserError("no video uploaded")
-    path = Path(path)
-    shown = path.name
-    if not path.is_file():
-        raise UserError(f"{shown}: upload not found (try again)")
-    if path.stat().st_size > max_bytes:
-        raise UserError(f"{shown}: file is {path.stat().st_size / 1e6:.0f} MB, above the demo's "
-                        f"{max_bytes / 1e6:.0f} MB limit for videos")
+    path, shown, _ = check_upload(path, "video", max_bytes)
     try:
         info = probe_video(path)
     except UserError as exc:
         raise UserError(str(exc).replace(str(path), shown)) from None
-    if info.width * info.height > 4096 * 2160:
-        raise UserError(f"{shown}: {info.width}x{info.height} frames are above the demo's 4K limit")
+    limit = f"the demo's {pixels_text(max_pixels)} limit"
+    if info.width * info.height > max_pixels:
+        raise UserError(f"{shown}: {info.width}x{info.height} frames are above {limit}")
     total = min(info.frames, max_frames) if info.frames else max_frames
     out_dir = Path(out_dir)
     out = out_dir / f"{_slug(path.stem)}_depth.mp4"
     writer = DepthVideoWriter(out, info.fps, "side-by-side")
     n = 0
-    with writer:
-        for _, rgb in iter_video(path):
-            if n >= max_frames:
-                break
-            depth = model.predictor.predict(rgb)
-            writer.write(rgb, depth)
-            n += 1
-            if progress is not None:
-                progress(min(n / max(total, 1), 1.0), f"frame {n} / {total}")
+    try:
+        with writer:
+            for index, rgb in iter_video(path):
+                if n >= max_frames:
+                    break
+                h, w = rgb.shape[:2]
+                if w * h > max_pixels:
+                    raise UserError(f"{shown}: frame {index} is {w}x{h}, above {limit} "
+                                    "(the clip changes resolution)")
+                depth = model.predictor.predict(rgb)
+                writer.write(rgb, depth)
+                n += 1
+                if progress is not None:
+                    progress(min(n / max(total, 1), 1.0), f"frame {n} / {total}")
+    except UserError as exc:   # iter_video's messages name the server's path: show the name only
+        raise UserError(str(exc).replace(str(path), shown)) from None
     return to_browser_mp4(out), out, n
 
 
+def pixels_text(pixels: int) -> str:
+    return "4K (4096x2160)" if pixels == MAX_VIDEO_PIXELS else f"{pixels / 1e6:.2g} MP"
+
+
 def session_dir() -> Path:
-    """A fresh folder for one request's downloads (under the system temp folder, which Gradio
-    serves files from)."""
+    """A fresh folder under the system temp folder (the demo itself uses `SessionFolders`)."""
     return Path(tempfile.mkdtemp(prefix="physdepth-demo-"))
+
+
+# --------------------------------------------------------------------------- sessions
+_SAFE_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+def _session_name(session: str | None) -> str:
+    """A folder name for a session id. The id comes from the client, so anything but a plain
+    token (`../..`, a slash, 1 kB of text) is hashed instead of used."""
+    if not session:
+        return "no-session"
+    if _SAFE_ID.fullmatch(session):
+        return session
+    return "h" + hashlib.sha256(session.encode("utf-8", "replace")).hexdigest()[:32]
+
+
+class SessionFolders:
+    """The demo's outputs, one folder per browser session under `root`: `root/<session>/<panel>-*`.
+
+    - a new request of a panel replaces that session's previous folder of the same panel (the page
+      shows only the latest downloads, so older ones are unreachable disk);
+    - `remove(session)` deletes a session's folder (on gradio's unload: tab closed or reloaded);
+      a session with a request still running is removed when that request ends;
+    - `sweep()` deletes session folders unused for `max_age_s` (run at launch and at each
+      request, so a crashed browser or a client that never unloads does not keep its files).
+    Thread-safe: gradio runs handlers and the unload hook on worker threads."""
+
+    def __init__(self, root: str | os.PathLike, max_age_s: float = DEFAULT_SESSION_MINUTES * 60,
+                 gradio_dir: str | os.PathLike | None = None):
+        if not (math.isfinite(max_age_s) and max_age_s > 0):
+            raise UserError(f"session age {max_age_s}: must be a positive number of seconds")
+        self.root = Path(root)
+        # gradio 6's gr.File(type="filepath") leaves one empty `tmp*` file in its upload folder per
+        # request (components/file.py, NamedTemporaryFile(delete=False) never used); the sweep
+        # removes those that are old, since gradio's own delete_cache does not know them.
+        self.gradio_dir = Path(gradio_dir) if gradio_dir is not None else None
+        self.max_age_s = float(max_age_s)
+        self._lock = threading.Lock()
+        self._busy: dict[str, int] = {}     # folder name → requests running
+        self._closed: set[str] = set()      # unloaded while busy: remove when the last request ends
+        self.created: set[str] = set()      # sessions this process made (removed at shutdown)
+
+    def _touch(self, folder: Path) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        os.utime(folder)   # the age counts from the last use, not the first
+
+    @contextmanager
+    def request(self, session: str | None) -> Iterator[str]:
+        """Mark `session` busy for the duration (the sweep and `remove` leave it alone)."""
+        name = _session_name(session)
+        with self._lock:
+            self._busy[name] = self._busy.get(name, 0) + 1
+            self._closed.discard(name)
+        try:
+            yield name
+        finally:
+            with self._lock:
+                self._busy[name] -= 1
+                if not self._busy[name]:
+                    del self._busy[name]
+                    if name in self._closed:
+                        self._closed.discard(name)
+                        shutil.rmtree(self.root / name, ignore_errors=True)
+
+    def new(self, session: str | None, panel: str) -> Path:
+        """A fresh folder for one request of `panel`, replacing the session's previous one."""
+        name = _session_name(session)
+        folder = self.root / name
+        with self._lock:
+            self._touch(folder)
+            self.created.add(name)
+            for old in folder.glob(f"{panel}-*"):
+                shutil.rmtree(old, ignore_errors=True)
+            return Path(tempfile.mkdtemp(prefix=f"{panel}-", dir=folder))
+
+    def remove(self, session: str | None) -> bool:
+        """Delete the session's folder now, or when its running request ends. True if deleted now."""
+        name = _session_name(session)
+        with self._lock:
+            if self._busy.get(name):
+                self._closed.add(name)
+                return False
+            self.created.discard(name)
+            shutil.rmtree(self.root / name, ignore_errors=True)
+            return True
+
+    def sweep(self, now: float | None = None) -> list[str]:
+        """Delete every session folder (and stray file) under root unused for max_age_s; returns
+        the names removed. Busy sessions are kept whatever their age."""
+        now = time.time() if now is None else now
+        removed = []
+        with self._lock:
+            try:
+                entries = list(os.scandir(self.root))
+            except FileNotFoundError:
+                entries = []
+            for entry in entries:
+                if entry.name in self._busy:
+                    continue
+                try:
+                    age = now - entry.stat(follow_symlinks=False).st_mtime
+                except FileNotFoundError:
+                    continue
+                if age <= self.max_age_s:
+                    continue
+                if entry.is_dir(follow_symlinks=False):
+                    shutil.rmtree(entry.path, ignore_errors=True)
+                else:
+                    Path(entry.path).unlink(missing_ok=True)
+                self.created.discard(entry.name)
+                removed.append(entry.name)
+        if self.gradio_dir is not None:
+            removed += _sweep_empty_tempfiles(self.gradio_dir, now - self.max_age_s)
+        return removed
+
+    def close(self) -> None:
+        """Delete the sessions this process made (at shutdown; other processes' folders are left
+        to their own sweep)."""
+        with self._lock:
+            for name in list(self.created):
+                shutil.rmtree(self.root / name, ignore_errors=True)
+            self.created.clear()
+
+    def usage_bytes(self) -> int:
+        """Bytes of the files under root (what the sessions hold on disk now)."""
+        return tree_bytes(self.root)
+
+
+def _sweep_empty_tempfiles(folder: Path, before: float) -> list[str]:
+    """Delete the empty `tmp*` files directly in `folder` last changed before `before`."""
+    removed = []
+    try:
+        entries = list(os.scandir(folder))
+    except FileNotFoundError:
+        return removed
+    for entry in entries:
+        if not entry.name.startswith("tmp") or not entry.is_file(follow_symlinks=False):
+            continue
+        try:
+            st = entry.stat(follow_symlinks=False)
+        except FileNotFoundError:
+            continue
+        if st.st_size == 0 and st.st_mtime < before:
+            Path(entry.path).unlink(missing_ok=True)
+            removed.append(entry.name)
+    return removed
+
+
+def tree_bytes(root: str | os.PathLike) -> int:
+    """Total size of the regular files under `root` (0 when it does not exist)."""
+    total = 0
+    for dirpath, _, names in os.walk(root):
+        for n in names:
+            try:
+                total += os.lstat(os.path.join(dirpath, n)).st_size
+            except FileNotFoundError:
+                pass
+    return total
+
+
+# --------------------------------------------------------------------------- messages
+# An absolute POSIX or Windows path (at least two components) not glued to a word: the page shows
+# only its last component. Relative text such as "β [1/m]" or "fx,fy" is left alone.
+_ABS_PATH = re.compile(r"(?<![\w.~-])(?:[A-Za-z]:)?[\\/](?:[^\s'\"`<>|:*?\\/]+[\\/])+([^\s'\"`<>|:*?\\/]*)")
+
+
+def scrub_paths(text: str) -> str:
+    """`text` with every absolute path replaced by its file name (server folders stay private)."""
+    return _ABS_PATH.sub(lambda m: m.group(1) or "…", text)
