@@ -33,7 +33,8 @@ CONFIG_KEY = "physdepth_config"
 # ask for arbitrary memory.
 MAX_TENSOR_BYTES = 256 << 20             # one tensor: 8x the largest of any preset
 MAX_WEIGHTS_BYTES = 4 << 30              # a .safetensors: 7x the largest preset
-MAX_CKPT_BYTES = 3 * MAX_WEIGHTS_BYTES + (256 << 20)  # + Adam's two moments + small state
+# + Adam's two moments, the EMA's copy (train.ema_decay) and the best weights (train.select=best)
+MAX_CKPT_BYTES = 5 * MAX_WEIGHTS_BYTES + (256 << 20)
 MAX_CKPT_MEMBERS = 100_000
 # torch.save stores zip members uncompressed (ratio 1; float weights would deflate ~1.1x): a
 # member over 1 MiB that inflates more than 10x is a bomb, not a checkpoint.
@@ -46,14 +47,16 @@ _ST_ITEMSIZE = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E4M3": 1, "F8_E4M3FNUZ": 1, "F8
                 "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8, "C64": 8}
 
 
-def save_weights(model: torch.nn.Module, cfg: Config, path: str | Path,
+def save_weights(model: torch.nn.Module | dict[str, torch.Tensor], cfg: Config, path: str | Path,
                  extra: dict[str, str] | None = None) -> None:
-    """Write `model`'s weights + config to a safetensors file atomically."""
+    """Write `model`'s weights (a module, or its state dict: the EMA's or the best step's
+    copy) + config to a safetensors file atomically."""
     from safetensors.torch import save_file
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     metadata = {CONFIG_KEY: json.dumps(cfg.to_dict()), "format": "physdepth", **(extra or {})}
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    state = model if isinstance(model, dict) else model.state_dict()
+    tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     save_file(tensors, str(tmp), metadata=metadata)
     os.replace(tmp, path)

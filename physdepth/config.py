@@ -156,6 +156,16 @@ class TrainConfig:
     max_nonfinite: int = 5                     # stop after this many non-finite losses in a row
     eval_max_depth: float = 80.0
     predictions_to_write: int = 4
+    # Convergence (issue "Training that converges"): the LR schedule, an EMA of the weights and
+    # which weights model.safetensors holds (physdepth.train.lr_factor, docs/interfaces.md).
+    # The defaults keep the behaviour of earlier runs (constant LR, no EMA, the last step's
+    # weights) until an experiment picks new ones from val numbers.
+    schedule: str = "constant"                 # constant | step | cosine, over train.max_steps
+    warmup_steps: int = 0                      # linear warm-up: step s < N runs at lr x (s+1)/N
+    lr_final_ratio: float = 0.1                # the final LR as a fraction of lr (step: the factor
+                                               # from 2/3 of max_steps on; cosine: the last step's)
+    ema_decay: float = 0.0                     # EMA of the weights, updated every optimiser step; 0: off
+    select: str = "last"                       # what model.safetensors holds: last | best (val abs_rel) | ema
 
 
 @dataclass
@@ -263,6 +273,7 @@ def _update(section: Any, values: dict[str, Any], where: str) -> None:
             raise ConfigError(f"{where}.{key}={value}: depth must be a positive number of metres "
                               "(0 gives log(0) and a division by zero)")
         _check_size(type(section).__name__, key, value, f"{where}.{key}")
+        _check_value(type(section).__name__, key, value, f"{where}.{key}")
         setattr(section, key, value)
 
 
@@ -272,6 +283,36 @@ _SIZE_BOUNDS: dict[tuple[str, str], tuple[int, int]] = {
     ("DataConfig", "batch_size"): (1, MAX_BATCH_SIZE),
     ("ModelConfig", "neck_dim"): (1, MAX_CHANNELS), ("ModelConfig", "decoder_channels"): (1, MAX_CHANNELS),
 }
+
+
+# (section class, field) -> the values it may take
+_CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
+    ("TrainConfig", "schedule"): ("constant", "step", "cosine"),
+    ("TrainConfig", "select"): ("last", "best", "ema"),
+}
+# (section class, field) -> (test, what the message says the value must be)
+_RANGES: dict[tuple[str, str], tuple[Any, str]] = {
+    ("TrainConfig", "warmup_steps"): (lambda v: v >= 0, "0 (no warm-up) or a positive step count"),
+    ("TrainConfig", "lr_final_ratio"): (lambda v: 0 <= v <= 1, "a fraction of train.lr in [0, 1]"),
+    # 1 would freeze the average at the initial weights
+    ("TrainConfig", "ema_decay"): (lambda v: 0 <= v < 1, "in [0, 1) (0: no EMA)"),
+}
+
+
+def _check_value(section: str, key: str, value: Any, where: str) -> None:
+    """Refuse a value outside the field's _CHOICES or _RANGES (one line naming field and value)."""
+    choices = _CHOICES.get((section, key))
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{where}={show(value)}: must be one of {', '.join(choices)}")
+    bound = _RANGES.get((section, key))
+    if bound is not None and not bound[0](value):
+        raise ConfigError(f"{where}={show(value)}: must be {bound[1]}")
+
+
+def check_train(train: TrainConfig, where: str = "train") -> None:
+    """Refuse train settings that contradict each other (checked once a config is complete)."""
+    if train.select == "ema" and train.ema_decay == 0:
+        raise ConfigError(f"{where}.select=ema: needs train.ema_decay > 0 (0 keeps no average)")
 
 
 def _check_size(section: str, key: str, value: Any, where: str) -> None:
@@ -331,6 +372,7 @@ def config_from_dict(data: dict[str, Any], where: str = "config") -> Config:
         if not isinstance(values, dict):
             raise ConfigError(f"{where}: section {name!r} must be a mapping")
         _update(getattr(cfg, name), values, f"{where}: {name}")
+    check_train(cfg.train, f"{where}: train")
     return cfg
 
 
@@ -406,4 +448,5 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
             apply_preset(cfg, value)
             continue
         _update(getattr(cfg, section), {key: value}, f"override {section}")
+    check_train(cfg.train)
     return cfg

@@ -5,6 +5,8 @@ The data order is a pure function of (seed, step), so `--resume` continues exact
 """
 from __future__ import annotations
 
+import copy
+import json
 import logging
 import math
 from pathlib import Path
@@ -13,7 +15,7 @@ from typing import Any
 import lightning as L
 import torch
 
-from .config import Config, config_from_dict
+from .config import Config, ConfigError, TrainConfig, config_from_dict
 from .data.registry import build_dataset
 from .data.sampler import ResumableSampler
 from .errors import UserError
@@ -24,6 +26,9 @@ from .build import build_model
 log = logging.getLogger(__name__)
 CONFIG_KEY = "physdepth_config"
 RNG_KEY = "physdepth_rng_state"
+SELECTION_KEY = "physdepth_selection"   # the checkpoint's record for train.select (best weights)
+# train.schedule=step: the LR drops to lr x lr_final_ratio from this fraction of max_steps on
+STEP_MILESTONE = 2 / 3
 
 
 class NonFiniteLossError(RuntimeError):
@@ -50,6 +55,58 @@ def flat_map_message(log_depth_std: float, median_depth: float, min_depth: float
             "weights (model.encoder_weights) or a lower train.lr")
 
 
+def lr_factor(step: int, train: TrainConfig) -> float:
+    """The LR at optimiser step `step` (0-based) as a fraction of train.lr (train.physics_lr
+    alike): a linear warm-up over train.warmup_steps ((s + 1) / N), then train.schedule over
+    the remaining steps to train.max_steps: constant 1; step 1, then lr_final_ratio from
+    STEP_MILESTONE (2/3) of max_steps on; cosine from 1 down to lr_final_ratio at the last step.
+
+    A pure function of (step, config): a resumed run (the scheduler's step count is in
+    last.ckpt) continues the same curve; resuming with another max_steps re-stretches it."""
+    t = train
+    if step < t.warmup_steps:
+        return (step + 1) / t.warmup_steps
+    if t.schedule == "step":
+        return t.lr_final_ratio if step >= round(STEP_MILESTONE * t.max_steps) else 1.0
+    if t.schedule == "cosine":
+        span = max(1, t.max_steps - 1 - t.warmup_steps)
+        progress = min(1.0, (step - t.warmup_steps) / span)
+        return t.lr_final_ratio + (1 - t.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+    return 1.0
+
+
+class WeightEMA(torch.nn.Module):
+    """An exponential moving average of a model's weights: parameters and floating-point
+    buffers (BatchNorm statistics) averaged, integer buffers copied. Its state (`module.*`,
+    `updates`) lives in the LightningModule's state_dict, so last.ckpt carries it and a
+    resumed run continues the same average."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        super().__init__()
+        self.decay = decay
+        self.module = copy.deepcopy(model)
+        self.module.requires_grad_(False)   # never trained: DDP and the optimiser leave it alone
+        self.register_buffer("updates", torch.zeros((), dtype=torch.long))
+
+    def rate(self) -> float:
+        """This update's decay: min(decay, (1 + n) / (10 + n)) after n updates (TensorFlow's
+        ExponentialMovingAverage with num_updates), so the random initial weights fade within
+        tens of steps instead of weighing decay^steps (0.999^600 = 55 %) at the end."""
+        n = int(self.updates)
+        return min(self.decay, (1 + n) / (10 + n))
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        rate, source = self.rate(), model.state_dict()
+        for name, value in self.module.state_dict().items():
+            new = source[name].detach()
+            if value.is_floating_point():
+                value.mul_(rate).add_(new.to(value.dtype), alpha=1 - rate)
+            else:
+                value.copy_(new)
+        self.updates += 1
+
+
 class PhysDepthModule(L.LightningModule):
     """Self-supervised training of PhysDepth: photometric + RCA + velocity + smoothness."""
 
@@ -64,10 +121,22 @@ class PhysDepthModule(L.LightningModule):
         self.nonfinite_total = 0
         self._pending_rng: dict | None = None
         self._val_log_depth: list[torch.Tensor] = []
+        # train.ema_decay > 0: the average validation scores and (select=ema) the run saves
+        self.ema = WeightEMA(self.model, self.cfg.train.ema_decay) if self.cfg.train.ema_decay > 0 else None
+        self._step_skipped = False
+        self._val_scores: list[float] = []
+        self._val_raw_scores: list[float] = []
+        # train.select=best: {"step", "val_abs_rel", "state"} of the best validation so far
+        self._best: dict | None = None
+        self._validated: dict | None = None   # {"step", "val_abs_rel", "raw_abs_rel"} of the last one
 
     # ------------------------------------------------------------------ steps
     def forward(self, image: torch.Tensor):
         return self.model(image)
+
+    def eval_model(self) -> torch.nn.Module:
+        """The weights validation scores: the EMA when train.ema_decay > 0, else the trained ones."""
+        return self.ema.module if self.ema is not None else self.model
 
     def _network_input(self, batch: dict) -> torch.Tensor:
         """Model B of tab:blds_ablation: the depth network sees the target frame through
@@ -123,7 +192,9 @@ class PhysDepthModule(L.LightningModule):
                 raise NonFiniteLossError(
                     f"{self.nonfinite_in_row} non-finite losses in a row at step {self.global_step}: "
                     "stopped (lower train.lr or check the data); last good checkpoint is kept")
+            self._step_skipped = True
             return None
+        self._step_skipped = False
         self.nonfinite_in_row = 0
         bs = batch["image"].shape[0]
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
@@ -142,7 +213,7 @@ class PhysDepthModule(L.LightningModule):
         return pred, None if m is None else m["abs_rel"]
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        output = self.model(batch["image"])
+        output = self.eval_model()(batch["image"])
         depths, d_rs = output.depth, getattr(output, "d_r", None)
         # (B, 1, Hg, Wg), or a list of (1, Hg, Wg) where native GT sizes differ (collate_samples)
         values, physics = [], []
@@ -155,18 +226,43 @@ class PhysDepthModule(L.LightningModule):
             self._val_log_depth.append(depth.detach().float().clamp(min=1e-6).log().flatten().cpu())
             if score is not None:
                 values.append(score)
+        self._val_scores.extend(values)
         if values:
             self.log("val/abs_rel", float(sum(values) / len(values)), prog_bar=True,
                      batch_size=len(values), sync_dist=True)
+        if self.ema is not None:  # the trained weights too: one more forward, beside the EMA's
+            raw = [s for s in (self._val_abs_rel(d, gt)[1] for d, gt in
+                               zip(self.model(batch["image"]).depth, batch["depth"])) if s is not None]
+            self._val_raw_scores.extend(raw)
+            if raw:
+                self.log("val/abs_rel_raw", float(sum(raw) / len(raw)), batch_size=len(raw), sync_dist=True)
         if physics:
             self.log("val/d_r_abs_rel", float(sum(physics) / len(physics)),
                      batch_size=len(physics), sync_dist=True)
 
     def on_validation_epoch_start(self) -> None:
         self._val_log_depth = []
+        self._val_scores, self._val_raw_scores = [], []
+
+    def _record_validation(self) -> None:
+        """Note this validation's mean abs_rel (over its images, like val/abs_rel) and, for
+        train.select=best, keep a CPU copy of the weights it scored if it is the best so far.
+        Every rank validates the whole val set (no distributed sampler): all agree."""
+        scores, raw = self._val_scores, self._val_raw_scores
+        self._val_scores, self._val_raw_scores = [], []
+        if not scores or (self._trainer is not None and self.trainer.sanity_checking):
+            return
+        score = float(sum(scores) / len(scores))
+        self._validated = {"step": int(self.global_step), "val_abs_rel": score,
+                           "raw_abs_rel": float(sum(raw) / len(raw)) if raw else score}
+        if self.cfg.train.select == "best" and (self._best is None or score < self._best["val_abs_rel"]):
+            state = {k: v.detach().to("cpu", copy=True) for k, v in self.eval_model().state_dict().items()}
+            self._best = {"step": int(self.global_step), "val_abs_rel": score, "state": state}
 
     def on_validation_epoch_end(self) -> None:
-        """Log the spread of the val depth maps and warn when they have collapsed to a flat map."""
+        """Record the score for train.select, log the spread of the val depth maps and warn
+        when they have collapsed to a flat map."""
+        self._record_validation()
         if not self._val_log_depth:
             return
         log_depth = torch.cat(self._val_log_depth)
@@ -184,10 +280,49 @@ class PhysDepthModule(L.LightningModule):
         ppm = getattr(self.model, "ppm", None)
         physics = ppm.physics_parameters() if ppm is not None else []
         ids = {id(p) for p in physics}
-        groups = [{"params": [p for p in self.parameters() if id(p) not in ids]}]
+        # self.model's, not self.parameters(): those would include the EMA's copy
+        groups = [{"params": [p for p in self.model.parameters() if id(p) not in ids]}]
         if physics:
             groups.append({"params": physics, "lr": self.cfg.train.physics_lr})
-        return torch.optim.Adam(groups, lr=self.cfg.train.lr, betas=(0.9, 0.999))
+        optimizer = torch.optim.Adam(groups, lr=self.cfg.train.lr, betas=(0.9, 0.999))
+        # One factor for every group (physics_lr scales with lr); stepped after every optimiser
+        # step, its step count saved in last.ckpt (Lightning's lr_schedulers).
+        train = self.cfg.train
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, train))
+        return {"optimizer": optimizer,
+                "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1}}
+
+    def optimizer_step(self, *args: Any, **kwargs: Any) -> None:
+        super().optimizer_step(*args, **kwargs)
+        # Here, not in on_train_batch_end: ModelCheckpoint saves in its own on_train_batch_end,
+        # which runs first, and must hold this step's average. A skipped step moves no weight.
+        if self.ema is not None and not self._step_skipped:
+            self.ema.update(self.model)
+
+    def selected_weights(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """(state dict, record) of the weights train.select picks for model.safetensors; the
+        record says which ({"mode", "step", "val_abs_rel"}; ema adds "decay" and "updates").
+        select=best without any scored validation falls back to the last weights, and says so
+        ("requested": "best")."""
+        t, step = self.cfg.train, int(self.global_step)
+        mode = t.select
+        if mode == "best" and self._best is None:
+            log.warning("train.select=best: no validation scored the weights (no val ground "
+                        "truth?): the last step's weights are saved")
+            mode = "last"
+        if mode == "best":
+            record = {"mode": "best", "step": self._best["step"], "val_abs_rel": self._best["val_abs_rel"]}
+            return self._best["state"], record
+        # the last validation's score, if it scored these very weights
+        v = self._validated if self._validated is not None and self._validated["step"] == step else None
+        if mode == "ema":
+            return self.ema.module.state_dict(), {
+                "mode": "ema", "step": step, "decay": t.ema_decay, "updates": int(self.ema.updates),
+                "val_abs_rel": v["val_abs_rel"] if v else None}
+        record = {"mode": "last", "step": step, "val_abs_rel": v["raw_abs_rel"] if v else None}
+        if t.select != mode:
+            record["requested"] = t.select
+        return self.model.state_dict(), record
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # The automask tie-break noise draws from torch's global RNG: keep its state, so a
@@ -195,11 +330,65 @@ class PhysDepthModule(L.LightningModule):
         checkpoint[RNG_KEY] = {"cpu": torch.get_rng_state()}
         if torch.cuda.is_available():
             checkpoint[RNG_KEY]["cuda"] = torch.cuda.get_rng_state_all()
+        # train.select=best: the best weights so far travel with the checkpoint (plain tensors)
+        checkpoint[SELECTION_KEY] = {"best": self._best, "validated": self._validated}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         # Called before the dataloaders are built: they skip what the run has already seen.
         self.resume_step = int(checkpoint.get("global_step", 0))
         self._pending_rng = checkpoint.get(RNG_KEY)
+        selection = checkpoint.get(SELECTION_KEY) or {}
+        self._best, self._validated = selection.get("best"), selection.get("validated")
+        # Called before the weights are loaded (strictly): a run resumed with the EMA switched
+        # on starts its average at the resumed weights; switched off, the saved one is dropped.
+        state = checkpoint.get("state_dict", {})
+        if self.ema is not None and not any(k.startswith("ema.") for k in state):
+            state.update({f"ema.module.{k[6:]}": v for k, v in list(state.items()) if k.startswith("model.")})
+            state["ema.updates"] = torch.zeros((), dtype=torch.long)
+        elif self.ema is None:
+            for k in [k for k in state if k.startswith("ema.")]:
+                del state[k]
+
+    def on_train_start(self) -> None:
+        # A checkpoint saved at a validation step is written before that validation runs, and
+        # Lightning does not rerun it on resume: score those weights here, as the
+        # uninterrupted run did, so train.select=best picks the same step.
+        every = self.trainer.val_check_batch
+        done = self._validated["step"] if self._validated else 0
+        if (self.resume_step and isinstance(every, int) and self.resume_step % every == 0
+                and done < self.resume_step and self.cfg.train.select == "best"):
+            self._score_for_selection()
+
+    @torch.no_grad()
+    def _score_for_selection(self) -> None:
+        """One pass of validation_step's scoring over the val set, outside Lightning's loop."""
+        from lightning.fabric.utilities.apply_func import move_data_to_device
+        loader = self.val_dataloader()
+        if not loader:
+            return
+        model = self.eval_model()
+        modes = [(m, m.training) for m in (model, self.model)]
+        model.eval()
+        self.model.eval()
+        self._val_scores, self._val_raw_scores = [], []
+        try:
+            with self.trainer.precision_plugin.val_step_context():
+                for i, batch in enumerate(loader):
+                    if i >= self.trainer.limit_val_batches:
+                        break
+                    batch = move_data_to_device(batch, self.device)
+                    pairs = [(model, self._val_scores)]
+                    if self.ema is not None:
+                        pairs.append((self.model, self._val_raw_scores))
+                    for net, scores in pairs:
+                        for depth, gt in zip(net(batch["image"]).depth, batch["depth"]):
+                            score = self._val_abs_rel(depth, gt)[1]
+                            if score is not None:
+                                scores.append(score)
+            self._record_validation()
+        finally:
+            for m, training in modes:
+                m.train(training)
 
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
         # The RNG is restored here, not in on_load_checkpoint: creating the dataloader iterator
@@ -348,6 +537,10 @@ def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool =
     Sets torch's thread count to `train.threads` for the process (0 leaves torch's default):
     at a fixed count, seed and config a CPU run is bit-reproducible (docs/interfaces.md)."""
     from .checkpoint import save_weights
+    try:  # a Config built in Python has not been through the checks of config_from_dict
+        config_from_dict(cfg.to_dict())
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     last = run_dir / "checkpoints" / "last.ckpt"
@@ -370,6 +563,10 @@ def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool =
         trainer.fit(module, ckpt_path=str(last) if resume else None, **_weights_only(trainer))
     out = run_dir / "model.safetensors"
     if trainer.is_global_zero:
-        save_weights(module.model, cfg, out, extra={"global_step": str(trainer.global_step),
-                                                    "nonfinite_steps": str(module.nonfinite_total)})
+        # train.select: the last step's weights, the best validated ones or the EMA; the record
+        # ("selected" in the metadata) goes into metrics.json
+        state, selected = module.selected_weights()
+        save_weights(state, cfg, out, extra={"global_step": str(trainer.global_step),
+                                             "nonfinite_steps": str(module.nonfinite_total),
+                                             "selected": json.dumps(selected)})
     return out

@@ -917,8 +917,8 @@ def test_flip_mirrors_the_samples_torchs_rng_picks(samples):
 # ============================================================================ train
 @covers("train.lr")
 def test_lr_is_the_rate_of_the_network_weights(base_lit):
-    assert base_lit.configure_optimizers().param_groups[0]["lr"] == 2e-4
-    groups = lit("train.lr=1e-3").configure_optimizers().param_groups
+    assert base_lit.configure_optimizers()["optimizer"].param_groups[0]["lr"] == 2e-4
+    groups = lit("train.lr=1e-3").configure_optimizers()["optimizer"].param_groups
     assert groups[0]["lr"] == 1e-3 and groups[1]["lr"] == 1e-2
     assert len(groups[0]["params"]) > 100
 
@@ -926,9 +926,9 @@ def test_lr_is_the_rate_of_the_network_weights(base_lit):
 @covers("train.physics_lr")
 def test_physics_lr_is_the_rate_of_the_rca_scalars(base_lit):
     physics = {id(p) for p in base_lit.model.ppm.physics_parameters()}
-    default = base_lit.configure_optimizers().param_groups
+    default = base_lit.configure_optimizers()["optimizer"].param_groups
     assert {id(p) for p in default[1]["params"]} == physics and default[1]["lr"] == 1e-2
-    groups = lit("train.physics_lr=0.5").configure_optimizers().param_groups
+    groups = lit("train.physics_lr=0.5").configure_optimizers()["optimizer"].param_groups
     assert groups[1]["lr"] == 0.5 and groups[0]["lr"] == 2e-4
 
 
@@ -1072,6 +1072,87 @@ def test_eval_max_depth_caps_the_validation_metric(base_lit):
     _, default = base_lit._val_abs_rel(pred, gt)
     _, capped = lit("train.eval_max_depth=50")._val_abs_rel(pred, gt)
     assert capped == pytest.approx(0.0, abs=1e-6) and default > 0.05
+
+
+def _lrs(module: train_mod.PhysDepthModule, steps: int) -> list[float]:
+    """The network group's LR at steps 0..steps-1, from the scheduler the module builds."""
+    built = module.configure_optimizers()
+    optimizer, scheduler = built["optimizer"], built["lr_scheduler"]["scheduler"]
+    seen = []
+    for _ in range(steps):
+        seen.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        scheduler.step()
+    return seen
+
+
+@covers("train.schedule")
+def test_schedule_decays_the_lr_over_max_steps(base_lit):
+    assert _lrs(lit("train.max_steps=3"), 3) == [2e-4] * 3                      # constant
+    step = _lrs(lit("train.max_steps=3", "train.schedule=step"), 3)             # x0.1 from step 2
+    assert step == pytest.approx([2e-4, 2e-4, 2e-5])
+    cosine = _lrs(lit("train.max_steps=3", "train.schedule=cosine"), 3)
+    assert cosine == pytest.approx([2e-4, 2e-4 * 0.55, 2e-5])
+
+
+@covers("train.warmup_steps")
+def test_warmup_steps_ramp_the_lr_up_linearly(base_lit):
+    assert _lrs(lit("train.max_steps=4", "train.warmup_steps=2"), 4) == pytest.approx([1e-4, 2e-4, 2e-4, 2e-4])
+
+
+@covers("train.lr_final_ratio")
+def test_lr_final_ratio_is_the_last_steps_fraction_of_lr(base_lit):
+    for ratio in (0.1, 0.5):
+        cosine = _lrs(lit("train.max_steps=3", "train.schedule=cosine", f"train.lr_final_ratio={ratio}"), 3)
+        assert cosine[-1] == pytest.approx(2e-4 * ratio)
+
+
+@covers("train.ema_decay")
+def test_ema_decay_averages_the_weights_after_every_optimiser_step(base_lit):
+    assert base_lit.ema is None and base_lit.eval_model() is base_lit.model
+    module = lit("train.ema_decay=0.5")
+    module.model = copy.deepcopy(module.model)          # lit()'s network is shared: step a copy
+    assert module.eval_model() is module.ema.module     # what validation scores
+    before = {k: v.clone() for k, v in module.ema.module.state_dict().items()}
+    params = [p for p in module.model.parameters() if p.requires_grad]
+    sgd = torch.optim.SGD(params, lr=1.0)
+
+    def closure():
+        for p in params:
+            p.grad = torch.ones_like(p)
+        return torch.zeros(())
+    module.optimizer_step(0, 0, sgd, closure)            # each weight moves by -1
+    rate = min(0.5, 1 / 10)                              # the first update's: (1 + 0) / (10 + 0)
+    name = next(k for k, p in module.model.named_parameters() if p.requires_grad)
+    after = module.ema.module.state_dict()[name]
+    torch.testing.assert_close(after, before[name] - (1 - rate))
+    assert int(module.ema.updates) == 1
+
+
+@covers("train.select")
+def test_select_picks_the_weights_model_safetensors_holds(base_lit):
+    state, record = base_lit.selected_weights()                          # last: the trained weights
+    assert record == {"mode": "last", "step": 0, "val_abs_rel": None}
+    assert all(torch.equal(state[k], v) for k, v in base_lit.model.state_dict().items())
+    best = lit("train.select=best")
+    best.model = copy.deepcopy(best.model)
+    best._val_scores = [0.3, 0.5]                       # one validation's per-image abs_rel
+    best._record_validation()
+    scored = {k: v.clone() for k, v in best.model.state_dict().items()}
+    with torch.no_grad():
+        next(best.model.parameters()).add_(1.0)         # trained on after the best validation
+    state, record = best.selected_weights()
+    assert record == {"mode": "best", "step": 0, "val_abs_rel": pytest.approx(0.4)}
+    assert all(torch.equal(state[k], v) for k, v in scored.items())
+    assert not all(torch.equal(state[k], v) for k, v in best.model.state_dict().items())
+    ema = lit("train.select=ema", "train.ema_decay=0.5")
+    ema.model = copy.deepcopy(ema.model)
+    with torch.no_grad():
+        next(ema.model.parameters()).add_(1.0)          # the trained weights moved, the EMA not yet
+    state, record = ema.selected_weights()
+    assert record["mode"] == "ema" and record["decay"] == 0.5 and record["updates"] == 0
+    assert all(torch.equal(state[k], v) for k, v in ema.ema.module.state_dict().items())
+    assert not all(torch.equal(state[k], v) for k, v in ema.model.state_dict().items())
 
 
 # ============================================================================ known silent no-ops

@@ -124,6 +124,20 @@ def _global_step(weights: Path) -> int | None:
         return None
 
 
+def _selected(weights: Path) -> dict | None:
+    """Which weights the run saved (train.select: {"mode", "step", "val_abs_rel", ...}), from
+    the weights' metadata; None for weights written without it."""
+    try:
+        import json
+
+        from safetensors import safe_open
+        with safe_open(str(weights), framework="pt") as f:
+            selected = json.loads((f.metadata() or {})["selected"])
+        return selected if isinstance(selected, dict) else None
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+
+
 def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = None) -> dict:
     """Evaluate the finished run on the test split, print the table, write metrics.json and a
     few colour-mapped predictions under run_dir/predictions.
@@ -155,6 +169,9 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
     result = evaluate(predictor, dataset, protocol, batch_size=cfg.data.batch_size)
     print(format_table(result, protocol))
     summary = result.to_dict()
+    selected = _selected(run_dir / "model.safetensors")   # what the evaluated weights are
+    if selected is not None:
+        summary["selected"] = selected
     if record is not None:
         from ..reproducibility import run_record
         summary["run"] = run_record(cfg.to_dict(), threads=record["threads"], train_s=record["train_s"],
