@@ -117,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     import httpx
 
     h, w = (int(v) for v in args.photo_size.split("x"))
+    load_before = os.getloadavg()[0]
     work = Path(tempfile.mkdtemp(prefix="physdepth-demo-load-"))
     gradio_dir = work / "gradio"
     env = {**os.environ, "GRADIO_TEMP_DIR": str(gradio_dir), "GRADIO_HEARTBEAT_INTERVAL": "1",
@@ -262,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         "video_latency_s": video[0] if video else None,
         "video_outcome": next((r["outcome"] for r in records if r["kind"] == "video"), None),
         "load_wall_s": load_s, "server_startup_s": startup_s,
+        "loadavg_1min_before_after": [load_before, os.getloadavg()[0]],   # the machine is shared
         "server_rss_idle_mib": rss_idle_kib / 1024, "server_rss_peak_mib": rss_hwm_kib / 1024,
         "server_rss_peak_polled_mib": rss_peak[0] / 1024,
         "session_bytes_at_end_of_load": during_bytes,
@@ -284,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                   "n": lat["n"]},
                  {"what": "busy refusal", "p50": results["busy_refusal_latency_s"]["p50"],
                   "max": results["busy_refusal_latency_s"]["max"], "n": len(busy)},
-                 {"what": "video (24 frames)", "max": results["video_latency_s"], "n": len(video)}],
+                 {"what": f"video ({args.video_frames} frames)", "max": results["video_latency_s"], "n": len(video)}],
                 ["what", "p50", "p90", "max", "n"], "latency [s]"))
     print()
     print(table([{"what": "server RSS idle / peak [MiB]", "value": f"{rss_idle_kib / 1024:.0f} / {rss_hwm_kib / 1024:.0f}"},
