@@ -119,7 +119,10 @@ def _rows() -> list[Row]:
         add("attenuation", form, [*PHYSDEPTH, f"loss.rca_form={form}"])
     add("fr", "R instead of f(R)", [*PHYSDEPTH, "model.ppm_input=r"])
     add("fr", "wide f(R) (stride-8 head)", [*PHYSDEPTH, "model.fr_head=wide"])
-    add("fr", "local f(R) + fidelity |f(R) − R|", [*PHYSDEPTH, "loss.rca_fidelity=0.1"])
+    # The default f(R) comes from the trunk (the paper); the local head is "strict radiance":
+    # no path from RCA to the features the decoder fuses.
+    add("fr", "strict radiance (local f(R))", [*PHYSDEPTH, "model.fr_head=local"])
+    add("fr", "local f(R) + fidelity |f(R) − R|", [*PHYSDEPTH, "model.fr_head=local", "loss.rca_fidelity=0.1"])
     add("mu_lambda", "mu fixed", [*PHYSDEPTH, "model.mu_mode=fixed"])
     add("mu_lambda", "mu per-pixel", [*PHYSDEPTH, "model.mu_mode=pixel"])
     add("mu_lambda", "lambda fixed", [*PHYSDEPTH, "model.lambda_mode=fixed"])

@@ -71,7 +71,9 @@ class ModelConfig:
     ppm_channels: str = "R"                    # R, G, B, RG, RB, GB, RGB
     ppm_resolution: str = "half"               # full | half: the ConvNeXt on the 2x2-pooled red channel
     ppm_input: str = "fr"                      # "fr": learned f(R) (identity at init); "r": raw R
-    fr_head: str = "local"                     # local: tone curve + 5x5 residual | wide: head on stride-8 features
+    # trunk: f(R) = R + a residual from the PPM's last stage, upsampled (the paper; RCA trains the
+    # ConvNeXt) | local: tone curve + 5x5 residual on R ("strict radiance") | wide: stride-8 head
+    fr_head: str = "trunk"
     mu_mode: str = "global"                    # fixed | global (one learnable scalar) | pixel (a map)
     lambda_mode: str = "global"                # fixed | global | pixel; the paper's main text: global
     fixed_mu: float = 0.05                     # the fixed value, or the initial one of global / pixel

@@ -8,7 +8,8 @@ I = J·t + A·(1 − t), t = exp(−β·d), the dark channel of I/A is then ≈ 
 
 β is unknown from one image, so the depth is relative (scored with median scaling). The airlight
 A is read where the dark channel is brightest (the most haze-opaque pixels, He et al. 2009). This
-gives the RCA Koschmieder form its A, and anyone a physics reference with no learned weight.
+gives the RCA Koschmieder form its A (:func:`rca_airlight`: read in the space of f(R), fixed at
+night), and anyone a physics reference with no learned weight.
 """
 from __future__ import annotations
 
@@ -18,6 +19,11 @@ import torch.nn.functional as F
 DCP_OMEGA = 0.95        # keep a little haze (He et al.): depth stays finite at the brightest pixel
 DCP_T_MIN = 0.05        # transmission floor: d̂ ≤ −ln(0.05) ≈ 3 / β̂
 AIRLIGHT_TOP = 0.001    # share of brightest dark-channel pixels that vote for A
+NIGHT_AIRLIGHT = 0.1    # the paper's study airlight (SPEC §3), RCA's A on a night frame
+# A frame whose mean brightness (mean of R, G, B over the image) is below this is a night frame.
+# Measured on the synthetic world (64×128, 6 frames each): night 0.27–0.31, day 0.35–0.43,
+# night-fog 0.34–0.37, rain 0.49–0.54, fog 0.59–0.63; real night frames (RobotCar) are darker.
+NIGHT_MEAN = 0.32
 
 
 def patch_size(height: int, width: int) -> int:
@@ -36,15 +42,35 @@ def dark_channel(image: torch.Tensor, patch: int | None = None) -> torch.Tensor:
 
 @torch.no_grad()
 def estimate_airlight(image: torch.Tensor, patch: int | None = None,
-                      top: float = AIRLIGHT_TOP) -> torch.Tensor:
+                      top: float = AIRLIGHT_TOP, values: torch.Tensor | None = None) -> torch.Tensor:
     """Per-image airlight A (B,C,1,1): the mean colour of the pixels whose dark channel is in the
-    top ``top`` share of the image (at least one pixel)."""
-    b, c, h, w = image.shape
+    top ``top`` share of the image (at least one pixel). ``values`` (B,C',H,W): read A from these
+    maps at those pixels instead (e.g. f(R)), giving (B,C',1,1)."""
+    b, _, h, w = image.shape
+    source = image if values is None else values
+    c = source.shape[1]
     dark = dark_channel(image, patch).flatten(1)
     k = max(1, int(round(top * h * w)))
     idx = dark.topk(k, dim=1).indices                           # (B, k)
-    pixels = image.flatten(2).gather(2, idx[:, None].expand(b, c, k))
+    pixels = source.flatten(2).gather(2, idx[:, None].expand(b, c, k))
     return pixels.mean(dim=2).view(b, c, 1, 1).clamp(1e-3, 1.0)
+
+
+def is_night(image: torch.Tensor, night_mean: float = NIGHT_MEAN) -> torch.Tensor:
+    """(B,) bool: frames whose mean brightness is below ``night_mean`` (see NIGHT_MEAN)."""
+    return image.flatten(1).mean(1) < night_mean
+
+
+@torch.no_grad()
+def rca_airlight(image: torch.Tensor, f_r: torch.Tensor, night_mean: float = NIGHT_MEAN) -> torch.Tensor:
+    """The airlight (B,1,1,1) of RCA's Koschmieder form, in the space of f(R): the mean of f(R)
+    where the image's dark channel is brightest. f(R) is what the inversion compares with A, and
+    once f(R) is tone-mapped, A read from raw RGB would sit on another scale. On a night frame
+    (:func:`is_night`) A is the paper's fixed NIGHT_AIRLIGHT: there the brightest dark-channel
+    pixels are the lamps, not the air. Detached: A is an estimate, not something to train."""
+    a = estimate_airlight(image, values=f_r.detach())
+    night = is_night(image, night_mean).view(-1, 1, 1, 1)
+    return torch.where(night, torch.full_like(a, NIGHT_AIRLIGHT), a)
 
 
 @torch.no_grad()

@@ -374,21 +374,29 @@ def test_ppm_resolution_half_runs_earlier_stages_on_the_pooled_channel(base, ima
 @covers("model.ppm_input")
 def test_ppm_input_r_makes_f_of_r_the_raw_red_channel(base, image):
     raw = build(ppm_input="r")
-    assert raw.ppm.local is None and base.ppm.local is not None
-    assert len(raw.ppm.physics_parameters()) == 2 and len(base.ppm.physics_parameters()) == 3
+    assert raw.ppm.trunk is None and base.ppm.trunk is not None
+    assert len(raw.ppm.physics_parameters()) == len(base.ppm.physics_parameters()) == 2   # μ, λ
     assert torch.equal(forward(raw, image).f_r, image[:, :1].clamp(F_EPS, 1))
-    # the learned f(R) moves with its parameters (a tone curve gamma = 2 here); raw R cannot
-    toned = copy.deepcopy(base)
+    # the learned f(R) moves with its parameters (the trunk residual's last conv, +0.1 here); raw R cannot
+    moved = copy.deepcopy(base)
     with torch.no_grad():
-        toned.ppm.local.gamma_raw.fill_(_softplus_inverse(2.0))
-    torch.testing.assert_close(forward(toned, image).f_r, image[:, :1].clamp(F_EPS, 1) ** 2)
+        moved.ppm.trunk.out.bias.fill_(0.1)
+    torch.testing.assert_close(forward(moved, image).f_r, (image[:, :1] + 0.1).clamp(F_EPS, 1))
 
 
 @covers("model.fr_head")
-def test_fr_head_wide_predicts_the_f_of_r_residual_from_ppm_features(base, image):
+def test_fr_head_trunk_local_wide_predict_the_f_of_r_residual(base, image):
+    # trunk (default): f(R) = R at init, a residual from the last stage (tests/test_fr_trunk.py)
+    assert base.ppm.head is None and base.ppm.local is None and base.ppm.trunk is not None
+    assert torch.equal(forward(base, image).f_r, image[:, :1].clamp(F_EPS, 1))
+    # local: a tone curve (gamma = 2 here) and a 5x5 residual on R, no trunk head
+    local = build(fr_head="local")
+    assert local.ppm.trunk is None and len(local.ppm.physics_parameters()) == 3   # μ, λ, γ
+    with torch.no_grad():
+        local.ppm.local.gamma_raw.fill_(_softplus_inverse(2.0))
+    torch.testing.assert_close(forward(local, image).f_r, image[:, :1].clamp(F_EPS, 1) ** 2)
     wide = build(fr_head="wide")
-    assert base.ppm.head is None and base.ppm.local is not None
-    assert wide.ppm.local is None and isinstance(wide.ppm.head, _WideHead)
+    assert wide.ppm.local is None and wide.ppm.trunk is None and isinstance(wide.ppm.head, _WideHead)
     assert wide.ppm.head.out.out_channels == 1
     with torch.no_grad():
         wide.ppm.head.out.bias.fill_(0.1)            # a residual of +0.1 everywhere
@@ -407,7 +415,7 @@ def test_mu_mode_fixed_global_pixel(base, base_out, image):
     names = lambda m: {n for n, _ in m.ppm.named_parameters()}           # noqa: E731
     fixed, pixel = build(mu_mode="fixed"), build(mu_mode="pixel")
     assert "mu_scalar.value" in names(base)                              # global: one learnable scalar
-    assert fixed.ppm.mu_scalar is None and len(fixed.ppm.physics_parameters()) == 2
+    assert fixed.ppm.mu_scalar is None and len(fixed.ppm.physics_parameters()) == 1
     assert not any(n.startswith("head.") for n in names(fixed))
     assert pixel.ppm.mu_scalar is None and pixel.ppm.head.out.out_channels == 1
     torch.testing.assert_close(forward(fixed, image).mu, torch.full_like(base_out.mu, 0.05))
@@ -420,7 +428,7 @@ def test_lambda_mode_fixed_global_pixel(base, base_out, image):
     names = lambda m: {n for n, _ in m.ppm.named_parameters()}           # noqa: E731
     fixed, pixel = build(lambda_mode="fixed"), build(lambda_mode="pixel")
     assert "lam_scalar.value" in names(base)
-    assert fixed.ppm.lam_scalar is None and len(fixed.ppm.physics_parameters()) == 2
+    assert fixed.ppm.lam_scalar is None and len(fixed.ppm.physics_parameters()) == 1
     assert pixel.ppm.lam_scalar is None and pixel.ppm.head.out.out_channels == 1
     torch.testing.assert_close(forward(fixed, image).lam, torch.ones_like(base_out.lam))
     assert torch.unique(base_out.lam).numel() == 1
@@ -608,8 +616,8 @@ def test_rca_zero_builds_the_ppm_without_its_rca_outputs(base, base_out, image):
     no_rca = build("loss.rca=0")
     out = forward(no_rca, image)
     assert out.f_r is None and out.d_r is None and out.red is not None and base_out.d_r is not None
-    assert no_rca.ppm.local is None and no_rca.ppm.physics_parameters() == []
-    assert len(base.ppm.physics_parameters()) == 3
+    assert no_rca.ppm.trunk is None and no_rca.ppm.physics_parameters() == []
+    assert len(base.ppm.physics_parameters()) == 2
 
 
 @covers("loss.photometric_channels")

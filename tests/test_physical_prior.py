@@ -45,23 +45,25 @@ def _fit_d_r(ppm: PhysicalPriorModule, image: torch.Tensor, target: torch.Tensor
 def test_default_rca_cannot_fit_an_arbitrary_depth_but_per_pixel_lambda_can() -> None:
     """A red texture that says nothing about a random smooth depth: a physical d_R (a global
     function of the local radiance) cannot match it, and at the default (global μ, λ, local
-    f(R)) training stays near the best constant map. Per-pixel λ, or the old default (per-pixel
+    f(R), pinned: the trunk head sees scene context) training stays near the best constant map.
+    Per-pixel λ, or the old default (per-pixel
     μ, λ and the wide f(R) head), fits it closely: that term carried nothing physical."""
     torch.manual_seed(0)
     h, w = 32, 96
     target = _smooth_depth(h, w)
     image = (torch.rand(1, 1, h, w) * 0.5 + 0.2).expand(1, 3, h, w).clone()
     best_constant = float(((target - target.median()) / target).abs().mean())
-    default = _fit_d_r(PhysicalPriorModule(), image, target)
+    default = _fit_d_r(PhysicalPriorModule(fr_head="local"), image, target)
     assert default > 0.8 * best_constant
-    for kwargs in (dict(lambda_mode="pixel"), dict(mu_mode="pixel", lambda_mode="pixel", fr_head="wide")):
+    for kwargs in (dict(lambda_mode="pixel", fr_head="local"),
+                   dict(mu_mode="pixel", lambda_mode="pixel", fr_head="wide")):
         torch.manual_seed(0)
         assert _fit_d_r(PhysicalPriorModule(**kwargs), image, target) < 0.25 * default, kwargs
 
 
 def test_local_f_r_sees_only_a_few_pixels() -> None:
-    """Changing R more than 2 pixels away leaves f(R) untouched at the default head."""
-    ppm = PhysicalPriorModule()
+    """Changing R more than 2 pixels away leaves f(R) untouched at the local head."""
+    ppm = PhysicalPriorModule(fr_head="local")
     with torch.no_grad():
         for p in ppm.local.residual.parameters():
             p.normal_(0, 0.5)                            # a trained-looking, non-zero residual
@@ -99,8 +101,9 @@ def _rca_grads(overrides: list[str], schedule: bool = False) -> dict[str, torch.
     return {n: p.grad for n, p in model.named_parameters()}
 
 
-def test_every_rca_parameter_receives_a_gradient_at_the_default() -> None:
-    grads = _rca_grads([])
+def test_every_rca_parameter_receives_a_gradient_at_the_local_head() -> None:
+    """The local head ("strict radiance"); the trunk default: tests/test_fr_trunk.py."""
+    grads = _rca_grads(["model.fr_head=local"])
     rca = {n: g for n, g in grads.items() if n.startswith("ppm.") and not n.startswith("ppm.backbone")}
     assert set(rca) >= {"ppm.mu_scalar.value", "ppm.lam_scalar.value", "ppm.local.gamma_raw",
                         "ppm.local.residual.2.weight"}
@@ -136,14 +139,15 @@ def _train_steps(overrides: list[str], start: dict[str, torch.Tensor] | None = N
 
 
 def test_detached_rca_trains_the_same_depth_network_as_ppm_alone() -> None:
-    """PhysDepth (detached) and +PPM differ in the RCA term alone. From the same weights, the
+    """At the local f(R) head, PhysDepth (detached) and +PPM differ in the RCA term alone. From the same weights, the
     detached term leaves the depth training untouched, to the bit; attached, it moves the depth.
     So a detached row's depth gain over base is the PPM's (the rows' starts still differ: the
     RCA heads are drawn from the same random stream before the decoder)."""
+    local = "model.fr_head=local"        # with the trunk f(R) (default) detached RCA trains the PPM
     start = {k: v.clone() for k, v in _train_steps(["loss.rca=0"], steps=0)[0].state_dict().items()}
     ppm, depth_ppm = _train_steps(["loss.rca=0"], start)
-    detached, depth_detached = _train_steps(["loss.rca=1.0", "loss.rca_detach_target=true"], start)
-    _, depth_attached = _train_steps(["loss.rca=1.0", "loss.rca_detach_target=false"], start)
+    detached, depth_detached = _train_steps([local, "loss.rca=1.0", "loss.rca_detach_target=true"], start)
+    _, depth_attached = _train_steps([local, "loss.rca=1.0", "loss.rca_detach_target=false"], start)
     shared = dict(ppm.named_parameters())
     for name, p in detached.named_parameters():
         if name in shared:
@@ -204,7 +208,7 @@ def test_legacy_mu_lambda_key_sets_both_modes() -> None:
     cfg = apply_overrides(Config(), ["model.mu_lambda=pixel"])
     assert (cfg.model.mu_mode, cfg.model.lambda_mode) == ("pixel", "pixel")
     assert (Config().model.mu_mode, Config().model.lambda_mode, Config().model.fr_head) == \
-        ("global", "global", "local")
+        ("global", "global", "trunk")
 
 
 def test_pixels_on_the_d_r_clamp_leave_the_mask() -> None:
@@ -246,10 +250,25 @@ def test_koschmieder_inversion_recovers_the_depth_of_a_synthetic_fog_frame() -> 
     assert float(((plain[..., 8:, :] - ground) / ground).abs().median()) > 0.3
 
 
-def test_koschmieder_model_output_carries_the_airlight() -> None:
+def test_koschmieder_model_output_carries_the_airlight_of_f_r_and_the_night_airlight() -> None:
+    """A is read in the space of f(R) (where the image's dark channel is brightest), so it follows
+    f(R)'s tone; on a night frame it is the paper's fixed 0.1, not the lamps."""
+    from physdepth.physics import NIGHT_AIRLIGHT, NIGHT_MEAN, rca_airlight
     cfg = apply_overrides(Config(), ["loss.rca_form=koschmieder"])
-    out = build_model(cfg)(torch.rand(2, 3, 32, 64))
+    model = build_model(cfg)
+    day = torch.rand(2, 3, 32, 64) * 0.5 + 0.3                          # mean 0.55: not night
+    day[:, :, :4, :8] = torch.tensor([0.9, 0.8, 0.85]).view(3, 1, 1)     # a hazy patch: A's pixels
+    out = model(day)
     assert out.airlight.shape == (2, 1, 1, 1) and bool(torch.isfinite(out.d_r).all())
+    torch.testing.assert_close(out.airlight, torch.full((2, 1, 1, 1), 0.9))   # f(R) = R at init
+    with torch.no_grad():
+        model.ppm.trunk.out.bias.fill_(-0.2)                             # f(R) = R − 0.2
+    torch.testing.assert_close(model(day).airlight, torch.full((2, 1, 1, 1), 0.7))
+    night = day * 0.2                                                    # mean 0.11
+    night[:, :, 10:16, 30:36] = 1.0                                      # a lamp
+    assert float(night.mean()) < NIGHT_MEAN < float(day.mean())
+    assert float(estimate_airlight(night)[0, 0]) == pytest.approx(1.0)   # the lamp, by the old rule
+    assert torch.equal(rca_airlight(night, night[:, :1]), torch.full((2, 1, 1, 1), NIGHT_AIRLIGHT))
 
 
 def test_dark_channel_prior_depth_orders_a_hazy_scene() -> None:

@@ -8,9 +8,11 @@ Forward models, all in terms of the optical depth τ = (μ/μ_ref)·d and I0 = e
 * ``koschmieder`` (beyond the paper: fog adds airlight A)          I = I0·t + A·(1 − t), t = exp(−μ·d)
 
 The Koschmieder form is Beer–Lambert plus the light that the air itself scatters towards the
-camera (Koschmieder 1924; the model of the study, SPEC §3). A is estimated per image from the
-brightest dark-channel pixels (physdepth.physics); where f(R) lies on the far side of A from I0
-no distance explains it, and d_R goes to the clamp (and leaves the RCA mask).
+camera (Koschmieder 1924; the model of the study, SPEC §3). A is estimated per image in the
+space of f(R): f(R)'s mean at the brightest dark-channel pixels; on a night frame it is the
+paper's fixed 0.1, as the brightest pixels there are lamps (physdepth.physics.rca_airlight).
+Where f(R) lies on the far side of A from I0 no distance explains it, and d_R goes to the clamp
+(and leaves the RCA mask).
 
 How μ enters the two ablation forms is our decision (the paper gives them with fixed a, b, c
 only): the distance is scaled by μ/μ_ref, μ_ref = 0.05 m⁻¹ (the default fixed μ). So the
@@ -89,7 +91,7 @@ def attenuation_forward(d: torch.Tensor, mu: torch.Tensor | float, lam: torch.Te
 def _require_airlight(airlight):
     if airlight is None:
         raise UserError("RCA form 'koschmieder' needs the airlight A (estimate it with "
-                        "physdepth.physics.estimate_airlight)")
+                        "physdepth.physics.rca_airlight)")
     return airlight
 
 

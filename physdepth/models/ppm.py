@@ -3,16 +3,28 @@
 It returns the stage-2/3/4 feature maps (strides 8, 16, 32) that are concatenated into the depth
 decoder, and, at input resolution, the three inputs of the RCA loss:
 
-* f(R), "a linearised, denoised representation of the scene's radiance". ``fr_head="local"``
-  (default): f(R) = clamp(R^γ + r_local, eps, 1) with one learnable global γ (a tone curve, 1 at
-  init) and a residual from two 3×3 convolutions on R alone — a 5×5-pixel receptive field, so
-  f(R) can denoise but cannot paint depth from scene context. ``fr_head="wide"`` (the old
-  option): f(R) = clamp(R + r) with r from a head on the stride-8 ConvNeXt features, whose
-  receptive field is the whole image. Both residuals start at zero: f(R) = R at init. With
+* f(R), "a linearised, denoised representation of the scene's radiance". ``fr_head="trunk"``
+  (default, the paper: "f(R) represents the feature from the last layer of PPM", which "requires
+  an up-sampling layer"): f(R) = clamp(R + r, eps, 1) with r from the ConvNeXt's last stage
+  (stride 32) upsampled to input resolution, with a skip from stride 8. Its gradient reaches the
+  trunk, so the RCA term trains the ConvNeXt and through it changes the features the decoder
+  fuses, even with d_ES detached (from the first step on: the zero-initialised last conv passes
+  no gradient upstream at the exact start). ``fr_head="local"`` (the "strict radiance" ablation):
+  f(R) = clamp(R^γ + r_local, eps, 1) with one learnable global γ (a tone curve, 1 at init) and a
+  residual from two 3×3 convolutions on R alone — a 5×5-pixel receptive field, no path to the
+  trunk, so detached RCA cannot change the depth. ``fr_head="wide"`` (the old option): r from a
+  head on the stride-8 ConvNeXt features. All residuals start at zero: f(R) = R at init. With
   ``input_mode="r"`` f(R) is the raw R (clamped to [eps, 1] so that ln f(R) stays finite).
 * μ > 0 (softplus + eps) and λ, each ``fixed`` (a constant), ``global`` (one learnable scalar,
   the paper's main text) or ``pixel`` (a map from the wide head, the supplement's reading — with
   a per-pixel λ, d_R can equal any depth and the RCA term constrains nothing).
+
+Identifiability (why "learnt vs fixed μ" can make no difference): with global μ, λ and f(R)'s
+residual at zero, d_R = (gλ − 1 − γ·ln R)/μ. Only γ/μ (the tone curve over the attenuation)
+shapes d_R; (gλ − 1)/μ is one additive constant, so g only rescales λ (any g is matched by
+λ' = λ·g/g'), and a fixed μ is matched by γ and λ scaled with it. Under median scaling even the
+overall 1/μ scale drops out. Only a non-zero residual (local detail, or the trunk's scene
+context) makes more than γ/μ and one offset identifiable.
 
 ``rca_outputs=False`` builds the features alone (the +PPM row without the RCA term), so no
 parameter is left without a gradient. The module does not compute d_R: the loss module owns its
@@ -33,7 +45,7 @@ from physdepth.models.encoders import create_timm, crop_to, pad_to_multiple
 CHANNEL_SETS = ("R", "G", "B", "RG", "RB", "GB", "RGB")
 PARAM_MODES = ("fixed", "global", "pixel")
 INPUT_MODES = ("fr", "r")
-FR_HEADS = ("local", "wide")
+FR_HEADS = ("trunk", "local", "wide")
 RESOLUTIONS = ("full", "half")
 _RGB_INDEX = {"R": 0, "G": 1, "B": 2}
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -87,6 +99,26 @@ class _WideHead(nn.Module):
         return F.interpolate(self.out(h), size=x.shape[-2:], mode="bilinear", align_corners=False)
 
 
+class _TrunkHead(nn.Module):
+    """f(R)'s residual from the ConvNeXt's last stage (stride 32), with a skip from stride 8,
+    bilinearly upsampled to input resolution (the paper's "up-sampling layer"). The last conv is
+    zero-initialised: f(R) = R at init."""
+
+    def __init__(self, channels8: int, channels32: int, width: int = 32) -> None:
+        super().__init__()
+        self.deep = nn.Sequential(nn.Conv2d(channels32, width, 1), nn.ELU())
+        self.skip = nn.Sequential(nn.Conv2d(channels8, width, 1), nn.ELU())
+        self.fuse = nn.Sequential(nn.Conv2d(2 * width, width, 3, padding=1), nn.ELU())
+        self.out = nn.Conv2d(width, 1, 3, padding=1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, feat8: torch.Tensor, feat32: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        deep = F.interpolate(self.deep(feat32), size=feat8.shape[-2:], mode="bilinear", align_corners=False)
+        h = self.fuse(torch.cat([deep, self.skip(feat8)], 1))
+        return F.interpolate(self.out(h), size=size, mode="bilinear", align_corners=False)
+
+
 class LocalRadiance(nn.Module):
     """f(R) = clamp(R^γ + r, eps, 1): a global learnable tone curve (γ = 1 at init) and a
     denoising residual r from two 3×3 convolutions on R (5×5 receptive field, zero at init).
@@ -129,7 +161,8 @@ class PhysicalPriorModule(nn.Module):
             x 1.5 (``create_timm(channels=...)``).
         channels: input channel set, one of R, G, B, RG, RB, GB, RGB.
         input_mode: "fr" (learned f(R), identity at init) or "r" (raw R).
-        fr_head: "local" (tone curve + 5×5 residual) or "wide" (head on stride-8 features).
+        fr_head: "trunk" (residual from the last stage, upsampled; the paper), "local" (tone
+            curve + 5×5 residual, no path to the trunk) or "wide" (head on stride-8 features).
         mu_mode, lambda_mode: "fixed", "global" or "pixel", each on its own.
         fixed_mu, fixed_lambda: the fixed values, and the initial values of the other modes.
         rca_outputs: False builds the features only (no f(R), mu, lam, no parameters for them).
@@ -139,7 +172,7 @@ class PhysicalPriorModule(nn.Module):
     """
 
     def __init__(self, encoder: str = "convnext_atto", weights: str | None = None,
-                 channels: str = "R", input_mode: str = "fr", fr_head: str = "local",
+                 channels: str = "R", input_mode: str = "fr", fr_head: str = "trunk",
                  mu_mode: str = "global", lambda_mode: str = "global",
                  fixed_mu: float = 0.05, fixed_lambda: float = 1.0, rca_outputs: bool = True,
                  resolution: str = "full") -> None:
@@ -176,6 +209,7 @@ class PhysicalPriorModule(nn.Module):
         # Only parameters that every forward uses exist (DDP without find_unused_parameters).
         self.local = None
         self.head = None
+        self.trunk = None
         self.mu_scalar = self.lam_scalar = None
         self.register_buffer("mu_fixed", torch.tensor(float(fixed_mu)))
         self.register_buffer("lam_fixed", torch.tensor(float(fixed_lambda)))
@@ -188,6 +222,8 @@ class PhysicalPriorModule(nn.Module):
             self.head = _WideHead(self.feature_channels[0], len(self.index), bias)
         if input_mode == "fr" and fr_head == "local":
             self.local = LocalRadiance()
+        if input_mode == "fr" and fr_head == "trunk":
+            self.trunk = _TrunkHead(self.feature_channels[0], self.feature_channels[2])
         if mu_mode == "global":
             self.mu_scalar = _Scalar(mu_raw)
         if lambda_mode == "global":
@@ -210,7 +246,8 @@ class PhysicalPriorModule(nn.Module):
 
     def has_rca_parameters(self) -> bool:
         """Whether anything in f(R), μ or λ can learn (with raw R and fixed μ, λ nothing can)."""
-        return any(m is not None for m in (self.local, self.head, self.mu_scalar, self.lam_scalar))
+        return any(m is not None for m in (self.local, self.head, self.trunk, self.mu_scalar,
+                                           self.lam_scalar))
 
     def select(self, image: torch.Tensor) -> torch.Tensor:
         """The PPM input channels of an RGB image (B,3,H,W) -> (B,C,H,W)."""
@@ -244,6 +281,8 @@ class PhysicalPriorModule(nn.Module):
         r = red.mean(1, keepdim=True)                 # one radiance value for multi-channel sets
         if self.local is not None:
             r = self.local(r)
+        elif self.trunk is not None:
+            r = r + self.trunk(features[0], features[2], tuple(padded.shape[-2:]))
         elif self.input_mode == "fr":
             r = r + raw[:, :1]
         f_r = r.clamp(F_EPS, 1.0)
