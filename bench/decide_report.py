@@ -15,7 +15,7 @@ from pathlib import Path
 
 from physdepth.ablate import TRANSFER_CONDITIONS, Budget, constant_reference, dcp_reference, prepare_data
 from physdepth.io import write_json_atomic
-from physdepth.physics_report import format_physics_report, plot_curves
+from physdepth.physics_report import format_physics_report, load_records, plot_curves
 
 ROOT = Path(__file__).resolve().parent
 # The generated tables sit in BENCHMARKS.md between these two lines (the first is the report's own).
@@ -39,7 +39,7 @@ def main() -> None:
     ap.add_argument("--out", help="also write the markdown here")
     ap.add_argument("--splice", type=Path, help="replace the generated tables in this markdown file")
     args = ap.parse_args()
-    results = [json.loads(p.read_text()) for p in sorted(Path(args.records).glob("*.json"))]
+    results = load_records(args.records)          # refuses a record with no code version
     budget = Budget()
     refs_path = ROOT / "results" / "decide_references.json"
     if refs_path.is_file():

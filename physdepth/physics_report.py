@@ -8,10 +8,13 @@ figure.
 """
 from __future__ import annotations
 
+import json
 import math
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
+
+from physdepth.errors import UserError
 
 # Two-sided 95 % Student-t quantiles by degrees of freedom (n − 1).
 _T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
@@ -25,6 +28,20 @@ def mean_ci(values: list[float]) -> tuple[float, float | None]:
         return mean, None
     sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
     return mean, _T95.get(n - 1, 1.96) * sd / math.sqrt(n)
+
+
+def load_records(folder: str | Path) -> list[dict]:
+    """The run records (``*.json``) of ``folder``, sorted by name. A record without a ``code``
+    field is refused (one-line UserError naming the file): with no recorded code version two such
+    records would compare equal (None == None) and be paired as like for like."""
+    records = []
+    for path in sorted(Path(folder).glob("*.json")):
+        record = json.loads(path.read_text())
+        if not isinstance(record, dict) or not record.get("code"):
+            raise UserError(f"{path}: run record has no 'code' field (the code version that scored "
+                            "it); re-score it with `physdepth ablate --record`")
+        records.append(record)
+    return records
 
 
 def _fmt(values: list[float], signed: bool = False) -> str:
@@ -59,6 +76,12 @@ def _bases(by_label: dict[str, list[dict]]) -> dict[str, dict[int, dict]]:
 def _commit(result: dict) -> str | None:
     """The commit that scored a record (None for records older than the field, or no git)."""
     return (result.get("code") or {}).get("commit")
+
+
+def _same_code(a: dict, b: dict) -> bool:
+    """Whether two records were scored by one known code version: an unknown one (no ``code``,
+    or no commit) matches nothing, not even another unknown one."""
+    return _commit(a) is not None and _commit(a) == _commit(b)
 
 
 def _per_seed(rows: list[dict], reference: dict[int, float]) -> str:
@@ -110,7 +133,7 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
             deltas = [r["test"]["abs_rel"] - ref[r["seed"]] for r in rs if r["seed"] in ref]
             is_ref = label in bases
             delta = "reference" if is_ref else (_fmt(deltas, signed=True) if deltas else "–")
-            if any(r["seed"] in ref and _commit(r) != _commit(ref_rows[r["seed"]]) for r in rs) and not is_ref:
+            if any(r["seed"] in ref and not _same_code(r, ref_rows[r["seed"]]) for r in rs) and not is_ref:
                 delta += " †"                 # a pair trained by two code versions: not like for like
             cells = " | ".join(_fmt([_test(r, s) for r in rs]) for s in splits)
             lines.append(f"| {label} | {','.join(str(r['seed']) + ('*' if r.get('resumed') else '') for r in sorted(rs, key=lambda r: r['seed']))} | "
@@ -132,7 +155,31 @@ def format_physics_report(results: list[dict], splits: tuple[str, ...],
             lines.append(f"| *{name}* | – | {cells} | – | – | – |")
         lines += ["", *verdicts, ""]
         lines += _transfer_table(cond, by_label, splits)
-    return "\n".join(lines)
+    return "\n".join(lines + _pooled(rows))
+
+
+def pooled_deltas(rows: dict[str, dict[str, list[dict]]], label: str) -> list[float]:
+    """A row's paired differences (row − its reference, same condition and seed) pooled over
+    every training condition."""
+    out = []
+    for by_label in rows.values():
+        ref = _bases(by_label)[_reference(label)]
+        out += [r["test"]["abs_rel"] - ref[r["seed"]]["test"]["abs_rel"]
+                for r in by_label.get(label, []) if r["seed"] in ref]
+    return out
+
+
+def _pooled(rows: dict[str, dict[str, list[dict]]]) -> list[str]:
+    """One verdict per row trained on more than one condition, its pairs pooled. Computed here
+    from the unrounded differences, so no figure in the text is a rounded mean of rounded means
+    (the night and fog means −0.071 and −0.072 pool to −0.0717, i.e. −0.072, not −0.071)."""
+    labels = [label for label in dict.fromkeys(l for by in rows.values() for l in by)
+              if label not in ("base", "base (scratch)")
+              and sum(label in by for by in rows.values()) > 1]
+    lines = [f"- {label}, pooled over {', '.join(c for c, by in rows.items() if label in by)} "
+             f"({len(d)} pairs; not a planned test): {verdict(d, _reference(label))}"
+             for label in labels if len(d := pooled_deltas(rows, label)) > 1]
+    return ["Pooled over the training conditions:", "", *lines, ""] if lines else []
 
 
 def _transfer_table(cond: str, by_label: dict[str, list[dict]], splits: tuple[str, ...]) -> list[str]:

@@ -12,7 +12,8 @@ def _run(label: str, seed: int, cond: str, test: float, d_r: float | None = None
     r = {"table": "physics", "label": label, "seed": seed, "condition": cond,
          "test": {"abs_rel": test}, "study": {"score": 0.5, "n_scored": 4},
          "transfer": {"fog": {"abs_rel": test + 0.2}},
-         "curve": [{"step": 249, "val_abs_rel": test + 0.05}, {"step": 499, "val_abs_rel": test}]}
+         "curve": [{"step": 249, "val_abs_rel": test + 0.05}, {"step": 499, "val_abs_rel": test}],
+         "code": {"commit": "c" * 40, "dirty": False}}
     if d_r is not None:
         r["d_r"] = {"test": {"abs_rel": d_r}}
     return r
@@ -63,9 +64,46 @@ def test_scratch_rows_pair_with_the_scratch_base_and_the_start_is_measured() -> 
 def test_a_pair_across_code_versions_is_marked() -> None:
     same = {"code": {"commit": "a" * 40, "dirty": False}}
     results = [{**_run("base", 0, "night", 0.40), **same}, {**_run("PhysDepth (detached)", 0, "night", 0.35), **same},
-               _run("base", 1, "night", 0.40), {**_run("PhysDepth mu fixed (detached)", 1, "night", 0.30), **same}]
+               {k: v for k, v in _run("base", 1, "night", 0.40).items() if k != "code"},
+               {**_run("PhysDepth mu fixed (detached)", 1, "night", 0.30), **same}]
     rows: dict[str, str] = {}
     for line in format_physics_report(results, ("night",), {"night": {"abs_rel": 0.68}}).splitlines():
         rows.setdefault(line.split(" | ")[0], line)                 # the main table's row, first
     assert rows["| PhysDepth (detached)"].rstrip().endswith("| -0.050 |")          # one code: a pair
     assert rows["| PhysDepth mu fixed (detached)"].rstrip().endswith("| -0.100 † |")  # base has no version
+
+
+def test_records_without_a_code_version_are_refused_and_unknown_versions_never_pair(tmp_path) -> None:
+    import json
+
+    from physdepth.errors import UserError
+    from physdepth.physics_report import load_records
+    code = {"code": {"commit": "a" * 40, "dirty": False}}
+    (tmp_path / "a.json").write_text(json.dumps({**_run("base", 0, "night", 0.4), **code}))
+    assert [r["label"] for r in load_records(tmp_path)] == ["base"]
+    no_code = {k: v for k, v in _run("PhysDepth (detached)", 0, "night", 0.3).items() if k != "code"}
+    (tmp_path / "b.json").write_text(json.dumps(no_code))
+    with pytest.raises(UserError) as err:
+        load_records(tmp_path)
+    assert str(tmp_path / "b.json") in str(err.value) and "'code'" in str(err.value)
+    assert "\n" not in str(err.value)
+    # Two records both without a commit (no git) are not the same version: None != None here.
+    nogit = {"code": {"commit": None, "dirty": None}}
+    text = format_physics_report([{**_run("base", 0, "night", 0.40), **nogit},
+                                  {**_run("PhysDepth (detached)", 0, "night", 0.35), **nogit}],
+                                 ("night",), {"night": {"abs_rel": 0.68}})
+    assert "| -0.050 † |" in text
+
+
+def test_pooled_verdict_rounds_the_unrounded_mean() -> None:
+    """Night −0.0713 and fog −0.0720 (each printed −0.071, −0.072) pool to −0.0717: −0.072."""
+    night = [-0.111464, -0.074819, -0.027706]
+    fog = [-0.044860, -0.009726, -0.161562]
+    results = []
+    for cond, deltas in (("night", night), ("fog", fog)):
+        for seed, d in enumerate(deltas):
+            results += [_run("base", seed, cond, 0.4), _run("PhysDepth (detached)", seed, cond, 0.4 + d)]
+    text = format_physics_report(results, ("night",), {"night": {"abs_rel": 0.68}})
+    assert "not distinguishable from base: -0.071 ± 0.104" in text              # night alone
+    line = next(l for l in text.splitlines() if "pooled over night, fog" in l)
+    assert "(6 pairs; not a planned test): better than base: -0.072 ± 0.060" in line
