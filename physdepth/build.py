@@ -15,7 +15,7 @@ from .errors import UserError
 log = logging.getLogger(__name__)
 
 
-def build_model(cfg: Any) -> nn.Module:
+def build_model(cfg: Any, seed: int | None = None) -> nn.Module:
     """The model of a whole run config (``physdepth.config.Config``).
 
     The network follows ``cfg.model``; the RCA forward model that turns f(R), μ, λ into d_R
@@ -23,13 +23,17 @@ def build_model(cfg: Any) -> nn.Module:
     Without the RCA term (``loss.rca=0``) the PPM is built without its f(R)/μ/λ outputs, whose
     parameters no loss would reach. A configuration whose RCA term can train nothing is
     reported with a warning.
+
+    ``seed`` (training passes ``train.seed``): every submodule's initial weights come from its
+    own stream keyed by (seed, module name), so the rows of an ablation at one seed share every
+    part they have in common (physdepth.rng). None: torch's global RNG, in construction order.
     """
     if cfg.model.host:
         from .plugin import build_plugged  # a host model with the PPM plugged in (SPEC §4)
-        model = build_plugged(cfg)
+        model = build_plugged(cfg, seed=seed)
     else:
         from .models.physdepth import PhysDepth
-        model = PhysDepth(cfg.model, rca_outputs=cfg.loss.rca > 0)
+        model = PhysDepth(cfg.model, rca_outputs=cfg.loss.rca > 0, seed=seed)
         model.rca_form, model.rca_g = cfg.loss.rca_form, cfg.loss.g
     weight = cfg.loss.rca_attach_weight
     if weight is not None and not (isinstance(weight, (int, float)) and 0 <= weight < float("inf")):

@@ -349,7 +349,7 @@ class HostModel(nn.Module):
         return self.pose_net(target, sources)
 
 
-def build_plugged(cfg: Any) -> nn.Module:
+def build_plugged(cfg: Any, seed: int | None = None) -> nn.Module:
     """The model of a run config whose ``model.host`` is set (``physdepth.config.Config``).
 
     ``model.host`` picks the host (``resnet18``: :class:`Monodepth2ResNet18`, encoder weights
@@ -357,26 +357,35 @@ def build_plugged(cfg: Any) -> nn.Module:
     (:class:`HostModel`), else ``model.plugin_mode`` = ``fusion`` | ``refine`` plugs in the PPM
     built from the ``model.ppm_*``, ``fr_head``, ``mu_mode`` / ``lambda_mode`` options. The pose net follows
     ``model.pose_*``; the RCA form and g follow ``loss.rca_form`` / ``loss.g``.
+
+    ``seed``: host, pose net, PPM and plug-in layers each from their own stream of that seed
+    (physdepth.rng.seeded: the host alone and the host with the PPM start alike); None: torch's
+    global RNG.
     """
     from physdepth.models.hosts import build_host
+    from physdepth.rng import seeded
     m = cfg.model
     if m.use_ppm and m.plugin_mode not in MODES:
         raise UserError(f"model.plugin_mode={m.plugin_mode!r}: must be one of {', '.join(MODES)}")
     refine = m.use_ppm and m.plugin_mode == "refine"
     # The refinement head reads only the host's full-resolution depth: a host with coarser heads
     # would hold parameters no loss reaches (DDP needs every parameter used).
-    host = build_host(m.host, m.min_depth, m.max_depth, 1 if refine else m.num_scales,
-                      m.encoder_weights)
+    with seeded(seed, "host"):
+        host = build_host(m.host, m.min_depth, m.max_depth, 1 if refine else m.num_scales,
+                          m.encoder_weights)
     for head in host.decoder.dispconv:
         init_depth_head(head.conv, m.init_depth, m.min_depth, m.max_depth)
-    pose_net = PoseNet(m.pose_channels, m.pose_variant, m.pose_translation_scale,
-                       m.pose_init_forward)
+    with seeded(seed, "pose_net"):
+        pose_net = PoseNet(m.pose_channels, m.pose_variant, m.pose_translation_scale,
+                           m.pose_init_forward)
     if not m.use_ppm:
         return HostModel(host, pose_net, m.num_scales)
-    ppm = PhysicalPriorModule.from_config(m, rca_outputs=cfg.loss.rca > 0)
-    if m.plugin_mode == "fusion":
-        model: _PhysicalOutputs = FusionPlugin(host, ppm, pose_net)
-    else:
-        model = RefinePlugin(host, ppm, pose_net, train_host=True, num_scales=m.num_scales)
+    with seeded(seed, "ppm"):
+        ppm = PhysicalPriorModule.from_config(m, rca_outputs=cfg.loss.rca > 0)
+    with seeded(seed, "plugin"):
+        if m.plugin_mode == "fusion":
+            model: _PhysicalOutputs = FusionPlugin(host, ppm, pose_net)
+        else:
+            model = RefinePlugin(host, ppm, pose_net, train_host=True, num_scales=m.num_scales)
     model.rca_form, model.rca_g = cfg.loss.rca_form, cfg.loss.g
     return model

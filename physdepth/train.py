@@ -115,7 +115,9 @@ class PhysDepthModule(L.LightningModule):
         # Saved as plain types so checkpoints load with torch.load(weights_only=True).
         self.save_hyperparameters({CONFIG_KEY: physdepth_config})
         self.cfg: Config = config_from_dict(physdepth_config)
-        self.model = build_model(self.cfg)
+        # Each submodule's initial weights from its own stream of train.seed (physdepth.rng):
+        # the rows of an ablation at one seed share every part they have in common.
+        self.model = build_model(self.cfg, seed=self.cfg.train.seed)
         self.resume_step = 0
         self.nonfinite_in_row = 0
         self.nonfinite_total = 0
@@ -138,6 +140,15 @@ class PhysDepthModule(L.LightningModule):
         """The weights validation scores: the EMA when train.ema_decay > 0, else the trained ones."""
         return self.ema.module if self.ema is not None else self.model
 
+    def stream(self, name: str, device: str | torch.device = "cpu") -> torch.Generator:
+        """The generator of the random stream ``name`` (flip, attenuation, automask) at this
+        step: a pure function of (train.seed, name, global step, rank) (physdepth.rng), so
+        adding the PPM, the augmentation or any other draw changes none of them, and a resumed
+        run draws exactly what the uninterrupted run drew."""
+        from .rng import stream_generator
+        return stream_generator(self.cfg.train.seed, name, int(self.global_step),
+                                int(self.global_rank), device=device)
+
     def _network_input(self, batch: dict) -> torch.Tensor:
         """Model B of tab:blds_ablation: the depth network sees the target frame through
         thickened air (beta ~ U[0, max]); the photometric loss still compares clean frames."""
@@ -155,7 +166,8 @@ class PhysDepthModule(L.LightningModule):
             if not bool(has_gt.all()):
                 own = self.model(image).depth.detach()
                 depth = torch.where(has_gt, depth, own)
-            beta = torch.rand(image.shape[0]).mul(self.cfg.data.augment_max_beta).tolist()
+            beta = torch.rand(image.shape[0], generator=self.stream("attenuation"))
+            beta = beta.mul(self.cfg.data.augment_max_beta).tolist()
             holes = self.hole_depth()
             return torch.stack([attenuate(img, d, b, max_depth=holes)
                                 for img, d, b in zip(image, depth, beta)]).clamp(0, 1)
@@ -173,14 +185,17 @@ class PhysDepthModule(L.LightningModule):
     def training_step(self, batch: dict, batch_idx: int):
         if self.cfg.data.flip:
             # Mirror half the samples (Monodepth2's augmentation, K kept consistent). Drawn from
-            # torch's RNG, whose state the checkpoint keeps: a resumed run flips the same samples.
+            # the step's own stream: a resumed run flips the same samples, and no module or
+            # other augmentation moves them.
             from .data.transforms import hflip_batch
-            batch = hflip_batch(batch, torch.rand(batch["image"].shape[0]) < 0.5)
+            flips = torch.rand(batch["image"].shape[0], generator=self.stream("flip")) < 0.5
+            batch = hflip_batch(batch, flips)
         output = self.model(self._network_input(batch))
         axisangle, translation = self.model.pose(batch["image"], batch["sources"])
         result = compute_losses(batch, output, axisangle, translation,
                                 loss_config_at(self.cfg.loss, self.global_step),
-                                min_depth=self.cfg.model.min_depth, max_depth=self.cfg.model.max_depth)
+                                min_depth=self.cfg.model.min_depth, max_depth=self.cfg.model.max_depth,
+                                noise_generator=self.stream("automask", batch["image"].device))
         loss = result["loss"]
         if not torch.isfinite(loss):
             # Skip the step: returning None makes Lightning skip backward and the optimizer.
@@ -325,8 +340,9 @@ class PhysDepthModule(L.LightningModule):
         return self.model.state_dict(), record
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        # The automask tie-break noise draws from torch's global RNG: keep its state, so a
-        # resumed run draws exactly what the uninterrupted run would have drawn.
+        # The step's own draws (flips, attenuation, automask noise) are pure functions of the
+        # step (self.stream); torch's global RNG is kept too, for anything else that draws
+        # from it, so a resumed run draws exactly what the uninterrupted run would have drawn.
         checkpoint[RNG_KEY] = {"cpu": torch.get_rng_state()}
         if torch.cuda.is_available():
             checkpoint[RNG_KEY]["cuda"] = torch.cuda.get_rng_state_all()

@@ -95,13 +95,15 @@ def build(*overrides: str, seed: int = 0, **model) -> nn.Module:
 _NETWORKS: dict[str, nn.Module] = {}
 
 
-def network(cfg: Config) -> nn.Module:
-    """build_model(cfg) from seed 0, built once per distinct model + loss section: the data and
-    train fields do not change the network, and building it is what costs."""
-    key = json.dumps([dataclasses.asdict(cfg.model), dataclasses.asdict(cfg.loss)])
+def network(cfg: Config, seed: int | None = None) -> nn.Module:
+    """build_model(cfg, seed) (seed None: from torch's RNG at seed 0), built once per distinct
+    model + loss section and seed: the data and other train fields do not change the network,
+    and building it is what costs."""
+    key = json.dumps([dataclasses.asdict(cfg.model), dataclasses.asdict(cfg.loss), seed])
     if key not in _NETWORKS:
-        torch.manual_seed(0)
-        _NETWORKS[key] = build_model(cfg)
+        with torch.random.fork_rng(devices=[]):   # whether it was cached must not show outside
+            torch.manual_seed(0)
+            _NETWORKS[key] = build_model(cfg, seed=seed)
     return _NETWORKS[key]
 
 
@@ -866,18 +868,20 @@ def test_test_samples_and_predictions_to_write_shape_the_final_evaluation(tmp_pa
     assert len(list((tmp_path / "predictions").glob("*.png"))) == 1
 
 
-def _attenuated(batch: dict, max_beta: float, seed: int = 1) -> torch.Tensor:
+def _attenuated(batch: dict, max_beta: float, seed: int = 0) -> torch.Tensor:
     """What Model B's network input should be: the target frame attenuated with beta drawn as
-    the module draws it (torch.rand(B) * max_beta), holes at the protocol's 80 m."""
+    the module draws it (torch.rand(B) * max_beta from the step's own stream: train.seed,
+    "attenuation", step 0, rank 0), holes at the protocol's 80 m."""
+    from physdepth.rng import stream_generator
     from physdepth.study import attenuate
-    torch.manual_seed(seed)
-    betas = torch.rand(batch["image"].shape[0]).mul(max_beta).tolist()
+    betas = torch.rand(batch["image"].shape[0], generator=stream_generator(seed, "attenuation", 0, 0))
+    betas = betas.mul(max_beta).tolist()
     return torch.stack([attenuate(img, d, b, max_depth=80.0)
                         for img, d, b in zip(batch["image"], batch["depth"], betas)]).clamp(0, 1)
 
 
-def _network_input(module, batch: dict, seed: int = 1) -> torch.Tensor:
-    torch.manual_seed(seed)
+def _network_input(module, batch: dict) -> torch.Tensor:
+    torch.manual_seed(1)      # the global RNG's state must not matter (the draw has its own stream)
     return module._network_input(batch)
 
 
@@ -901,10 +905,10 @@ def test_augment_max_beta_scales_the_attenuation(batch):
 
 
 @covers("data.flip")
-def test_flip_mirrors_the_samples_torchs_rng_picks(samples):
+def test_flip_mirrors_the_samples_the_flip_stream_picks(samples):
+    from physdepth.rng import stream_generator
     batch = collate_samples(samples)
-    torch.manual_seed(0)
-    which = torch.rand(2) < 0.5
+    which = torch.rand(2, generator=stream_generator(0, "flip", 0, 0)) < 0.5   # train.seed 0, step 0
     assert which.tolist() == [True, False]
     seen = {}
     for flip in (True, False):
@@ -955,7 +959,8 @@ def test_seed_picks_the_scenes_and_the_data_order(tmp_path, samples):
     a, b = samples[0], seeded._dataset("train", True, 1)[0]
     assert not torch.equal(a["depth"], b["depth"])                   # another street
     loader = with_trainer(seeded, tmp_path).train_dataloader()
-    expected = torch.randperm(8, generator=torch.Generator().manual_seed(1 * 100003)).tolist()
+    from physdepth.rng import stream_seed
+    expected = torch.randperm(8, generator=torch.Generator().manual_seed(stream_seed(1, "data_order", 0))).tolist()
     assert list(loader.sampler)[:8] == expected
     assert loader.generator.initial_seed() == 1000
 

@@ -124,7 +124,8 @@ def _weights_at_init() -> dict[str, torch.Tensor]:
     add_arguments(parser)
     cfg = config_from_args(parser.parse_args(ARGS))
     L.seed_everything(cfg.train.seed, verbose=False)
-    return {k: v.detach().clone() for k, v in build_model(cfg).state_dict().items()}
+    # The trainer builds each submodule from its own stream of train.seed (physdepth.rng).
+    return {k: v.detach().clone() for k, v in build_model(cfg, seed=cfg.train.seed).state_dict().items()}
 
 
 @pytest.mark.slow

@@ -6,6 +6,8 @@ from collections.abc import Iterator
 
 import torch
 
+from ..rng import stream_seed
+
 
 class ResumableSampler(torch.utils.data.Sampler[int]):
     """Yields `total` indices of a dataset of `size` items, reshuffled every pass over the data.
@@ -13,6 +15,8 @@ class ResumableSampler(torch.utils.data.Sampler[int]):
     Global position p (counted over all ranks) maps to pass p // size and slot p % size of that
     pass's permutation. Rank r of `world` takes positions r, r + world, ... so DDP ranks never
     share a sample. `start` (global positions already consumed) skips ahead on resume.
+    Each pass's permutation comes from its own stream (seed, "data_order", pass) (physdepth.rng):
+    nothing else a run draws can move the data order.
     """
 
     def __init__(self, size: int, total: int, seed: int = 0, rank: int = 0, world: int = 1,
@@ -27,7 +31,7 @@ class ResumableSampler(torch.utils.data.Sampler[int]):
     def _permutation(self, pass_index: int) -> torch.Tensor:
         if pass_index != self._perm_pass:
             if self.shuffle:
-                gen = torch.Generator().manual_seed(self.seed * 100003 + pass_index)
+                gen = torch.Generator().manual_seed(stream_seed(self.seed, "data_order", pass_index))
                 self._perm = torch.randperm(self.size, generator=gen)
             self._perm_pass = pass_index
         return self._perm

@@ -51,10 +51,12 @@ def _check_batch(batch: dict, sources: torch.Tensor | None) -> tuple[int, int, i
 def photometric_term(image: torch.Tensor, sources: torch.Tensor, K: torch.Tensor,
                      disparities: list[torch.Tensor], axisangle: torch.Tensor,
                      translation: torch.Tensor, cfg: LossConfig,
-                     min_depth: float = 0.1, max_depth: float = 80.0) -> tuple[torch.Tensor, dict]:
+                     min_depth: float = 0.1, max_depth: float = 80.0,
+                     noise_generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
     """Photometric loss averaged over scales, each scale's disparity upsampled to full size.
 
     Returns the loss and diagnostics (automask and warp-validity fractions at full size).
+    ``noise_generator``: the automask's tie-break noise, scale after scale (None: torch's RNG).
     """
     batch, num_src, _, height, width = sources.shape
     channels = getattr(cfg, "photometric_channels", "R")
@@ -84,7 +86,8 @@ def photometric_term(image: torch.Tensor, sources: torch.Tensor, K: torch.Tensor
         warped = warped.view(batch, num_src, *target.shape[1:])
         valid = valid.view(batch, num_src, 1, height, width)
         result = photometric_loss(target, warped, src, valid=valid if mask_out_of_view else None,
-                                  alpha=alpha, automask=use_automask, identity=identity)
+                                  alpha=alpha, automask=use_automask, identity=identity,
+                                  noise_generator=noise_generator)
         losses.append(result.loss)
         if scale == 0:
             diag["warp_valid_fraction"] = valid.float().mean().detach()
@@ -115,7 +118,8 @@ def loss_config_at(cfg: LossConfig, step: int) -> LossConfig:
 
 def compute_losses(batch: dict, output: Any, axisangle: torch.Tensor | None,
                    translation: torch.Tensor | None, cfg: LossConfig,
-                   min_depth: float = 0.1, max_depth: float = 80.0) -> dict[str, Any]:
+                   min_depth: float = 0.1, max_depth: float = 80.0,
+                   noise_generator: torch.Generator | None = None) -> dict[str, Any]:
     """Weighted sum of the PhysDepth losses for one batch.
 
     Args:
@@ -127,6 +131,8 @@ def compute_losses(batch: dict, output: Any, axisangle: torch.Tensor | None,
         cfg: loss weights and forms; a 0 weight skips the term.
         min_depth, max_depth: the depth range (disparities are clamped to it before warping;
             the RCA term is normalised by max_depth).
+        noise_generator: the automask's tie-break noise is drawn from it (training: the step's
+            own stream, physdepth.rng); None: from torch's global RNG.
 
     Returns:
         {"loss": scalar tensor with grad, "terms": {name: detached scalar}} with the unweighted
@@ -144,7 +150,8 @@ def compute_losses(batch: dict, output: Any, axisangle: torch.Tensor | None,
 
     if cfg.photometric > 0 and has_motion:
         value, diag = photometric_term(image, sources, batch["K"], disparities, _full(axisangle),
-                                       _full(translation), cfg, min_depth, max_depth)
+                                       _full(translation), cfg, min_depth, max_depth,
+                                       noise_generator)
         weighted.append(cfg.photometric * value)
         terms["photometric"] = value.detach()
         terms.update(diag)

@@ -69,6 +69,22 @@ def reprojection_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 
     return alpha * dssim + (1 - alpha) * l1
 
 
+# Scale of the automask's tie-break noise (Monodepth2): far below any real error difference.
+TIE_BREAK_NOISE = 1e-5
+
+
+def tie_break_noise(like: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """The automask's tie-break noise for the identity errors ``like``: N(0, 1e-5²) per pixel.
+
+    Drawn from ``generator`` (training passes the step's own ``automask`` stream, so the noise
+    of a step does not depend on which modules or augmentations drew before it; the generator
+    must live on ``like``'s device), or, without one, from torch's global RNG."""
+    if generator is None:
+        return torch.randn_like(like) * TIE_BREAK_NOISE
+    return torch.randn(like.shape, generator=generator, device=like.device,
+                       dtype=like.dtype) * TIE_BREAK_NOISE
+
+
 @dataclass
 class PhotometricResult:
     """Outcome of :func:`photometric_loss`.
@@ -88,7 +104,8 @@ class PhotometricResult:
 
 def photometric_loss(target: torch.Tensor, warped: torch.Tensor, sources: torch.Tensor | None = None,
                      valid: torch.Tensor | None = None, alpha: float = 0.85,
-                     automask: bool = True, identity: torch.Tensor | None = None) -> PhotometricResult:
+                     automask: bool = True, identity: torch.Tensor | None = None,
+                     noise_generator: torch.Generator | None = None) -> PhotometricResult:
     """Minimum reprojection loss over source frames with auto-masking of static pixels.
 
     Args:
@@ -103,6 +120,7 @@ def photometric_loss(target: torch.Tensor, warped: torch.Tensor, sources: torch.
             repeated frames) are ignored.
         identity: optional precomputed (B, S, H, W) reprojection error of the unwarped sources
             (saves recomputing it at every scale); noise is still added here.
+        noise_generator: where the tie-break noise is drawn from (:func:`tie_break_noise`).
     """
     if warped.dim() != 5 or warped.shape[0] != target.shape[0] or warped.shape[2:] != target.shape[1:]:
         raise UserError(f"photometric_loss: warped {tuple(warped.shape)} does not match target "
@@ -119,7 +137,7 @@ def photometric_loss(target: torch.Tensor, warped: torch.Tensor, sources: torch.
                 raise UserError("photometric_loss: automask needs the unwarped sources")
             identity = reprojection_error(sources.flatten(0, 1), tgt, alpha).view_as(reproj)
         # Tiny noise breaks exact ties (e.g. textureless regions) as in Monodepth2.
-        identity = identity + torch.randn_like(identity) * 1e-5
+        identity = identity + tie_break_noise(identity, noise_generator)
         candidates = torch.cat([identity, reproj], dim=1)
     error, index = candidates.min(dim=1, keepdim=True)
     mask = (index >= num_src) if automask else None

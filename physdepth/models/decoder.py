@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from physdepth.errors import UserError
+from physdepth.rng import init_seeding, sub_seeded
 
 
 def depth_range_constants(min_depth: float, max_depth: float) -> tuple[float, float]:
@@ -94,6 +95,32 @@ def _conv(cin: int, cout: int, block: str = "conv") -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, padding_mode="replicate"), nn.ELU())
 
 
+def _fused_conv(cin: int, extra: int, cout: int, block: str, part: str) -> nn.Sequential:
+    """:func:`_conv` taking ``cin`` base channels followed by ``extra`` fused (PPM) channels,
+    whose weights start at zero (see DepthDecoder).
+
+    Built inside a :func:`physdepth.rng.seeded` block (a training run), the layer draws from
+    its own stream ``decoder.<part>`` and its base channels are drawn exactly as the base
+    model's layer (same shape, same stream): a decoder with and without the PPM starts from
+    bit-identical base weights, so the rows of an ablation differ only by the PPM. The zero
+    columns are appended without a draw. Outside one, the layer is drawn whole from the global
+    RNG, as it always was."""
+    if init_seeding() is None:
+        layer = _conv(cin + extra, cout, block)
+        if extra:
+            with torch.no_grad():
+                layer[0].weight[:, -extra:] = 0
+        return layer
+    with sub_seeded(part):
+        layer = _conv(cin, cout, block)
+    if extra:
+        first = layer[0]
+        zeros = first.weight.new_zeros(first.weight.shape[0], extra, *first.weight.shape[2:])
+        first.weight = nn.Parameter(torch.cat([first.weight.detach(), zeros], 1))
+        first.in_channels = cin + extra
+    return layer
+
+
 class DepthDecoder(nn.Module):
     """Upsampling decoder with depth outputs at ``num_scales`` scales.
 
@@ -130,27 +157,26 @@ class DepthDecoder(nn.Module):
         self.num_scales = num_scales
         depth_range_constants(min_depth, max_depth)          # validates the range early
         self.min_depth, self.max_depth = min_depth, max_depth
-        cin = in_channels + skip_channels.get(32, 0) + extra_channels.get(32, 0)
-        self.up_convs = nn.ModuleList()
-        self.merge_convs = nn.ModuleList()
-        for i in range(4, -1, -1):
-            stride = 2 ** i
-            self.up_convs.append(_conv(cin, channels[i], block))
-            skip = skip_channels.get(stride, 0) + extra_channels.get(stride, 0)
-            self.merge_convs.append(_conv(channels[i] + skip, channels[i], block))
-            cin = channels[i]
         # Extra (PPM) features come last in each concatenation and start with zero weight: the
         # untrained model with the PPM predicts exactly what the base model does, so the fusion
         # cannot knock the young depth onto its floor or ceiling; the weights grow as training
         # finds the features useful (as the plug-in's widened host convolutions do).
-        with torch.no_grad():
-            if extra_channels.get(32):
-                self.up_convs[0][0].weight[:, -extra_channels[32]:] = 0
-            for n, i in enumerate(range(4, -1, -1)):
-                if extra_channels.get(2 ** i):
-                    self.merge_convs[n][0].weight[:, -extra_channels[2 ** i]:] = 0
-        self.heads = nn.ModuleList(nn.Conv2d(channels[i], 1, 3, padding=1, padding_mode="replicate")
-                                   for i in range(num_scales))
+        cin = in_channels + skip_channels.get(32, 0)
+        self.up_convs = nn.ModuleList()
+        self.merge_convs = nn.ModuleList()
+        for n, i in enumerate(range(4, -1, -1)):
+            stride = 2 ** i
+            self.up_convs.append(_fused_conv(cin, extra_channels.get(32, 0) if n == 0 else 0,
+                                             channels[i], block, f"up_convs.{n}"))
+            self.merge_convs.append(_fused_conv(channels[i] + skip_channels.get(stride, 0),
+                                                extra_channels.get(stride, 0), channels[i], block,
+                                                f"merge_convs.{n}"))
+            cin = channels[i]
+        heads = []
+        for i in range(num_scales):
+            with sub_seeded(f"heads.{i}"):
+                heads.append(nn.Conv2d(channels[i], 1, 3, padding=1, padding_mode="replicate"))
+        self.heads = nn.ModuleList(heads)
 
     def forward(self, bottleneck: torch.Tensor, skips: dict[int, torch.Tensor],
                 extra: dict[int, torch.Tensor] | None = None

@@ -15,6 +15,7 @@ from physdepth.models.weights import load_depth_head_weights
 from physdepth.models.output import DepthOutput, attach_physics
 from physdepth.models.pose import PoseNet
 from physdepth.models.ppm import PhysicalPriorModule, channel_indices
+from physdepth.rng import seeded
 
 STRIDE = 32      # the bottleneck stride; inputs are padded to a multiple of it
 
@@ -34,34 +35,50 @@ class PhysDepth(nn.Module):
     ``rca_form`` and ``rca_g`` (attributes, default "exp" and 1.3938) choose how ``d_r`` is
     computed from f(R), mu, lam; :func:`physdepth.build.build_model` sets them from the loss
     config. ``rca_outputs=False`` (a run without the RCA term) builds the PPM's features only.
+
+    ``seed`` (training passes ``train.seed``): each submodule (encoder, neck, attention, ppm,
+    decoder, pose_net) draws its initial weights from its own stream keyed by (seed, name)
+    (:func:`physdepth.rng.seeded`; the decoder's and the PPM's layers from streams of their
+    own), so adding or removing the PPM, its RCA heads or any other part changes no other
+    part's start: +PPM and the base model at one seed share their base network and pose net
+    bit for bit. Weight files (``encoder_weights``, ``ppm_weights``, ``decoder_weights``) still
+    replace what was drawn. ``seed=None``: everything is drawn from torch's global RNG in
+    construction order, as before.
     """
 
-    def __init__(self, cfg: ModelConfig | None = None, rca_outputs: bool = True) -> None:
+    def __init__(self, cfg: ModelConfig | None = None, rca_outputs: bool = True,
+                 seed: int | None = None) -> None:
         super().__init__()
         cfg = cfg if cfg is not None else ModelConfig()
         self.cfg = cfg
         dec = list(cfg.decoder_channels)
         if len(dec) != 5:
             raise UserError(f"decoder_channels={dec}: need 5 widths (strides 1, 2, 4, 8, 16)")
-        self.encoder = build_encoder(cfg.encoder, cfg.encoder_weights,
-                                     skip_channels=(dec[2], dec[3], dec[4]))
-        self.neck = UniDepthNeck(self.encoder.channels[-1], cfg.neck_dim)
-        self.attention = AttentionBlock(cfg.neck_dim, cfg.attention_heads)
+        with seeded(seed, "encoder"):
+            self.encoder = build_encoder(cfg.encoder, cfg.encoder_weights,
+                                         skip_channels=(dec[2], dec[3], dec[4]))
+        with seeded(seed, "neck"):
+            self.neck = UniDepthNeck(self.encoder.channels[-1], cfg.neck_dim)
+        with seeded(seed, "attention"):
+            self.attention = AttentionBlock(cfg.neck_dim, cfg.attention_heads)
         # tab:abl_channel_RobotCar_Night_baseline feeds the base model single channels / pairs.
         keep = torch.zeros(1, 3, 1, 1)
         keep[:, channel_indices(cfg.input_channels, "input_channels")] = 1.0
         self.register_buffer("input_mask", keep, persistent=False)
-        self.ppm = PhysicalPriorModule.from_config(cfg, rca_outputs) if cfg.use_ppm else None
+        with seeded(seed, "ppm"):
+            self.ppm = PhysicalPriorModule.from_config(cfg, rca_outputs) if cfg.use_ppm else None
         extra = dict(zip(self.ppm.feature_strides, self.ppm.feature_channels)) if self.ppm else {}
         skips = dict(zip(self.encoder.strides[:3], self.encoder.channels[:3]))
-        self.decoder = DepthDecoder(cfg.neck_dim, skips, extra, dec, cfg.num_scales,
-                                    cfg.min_depth, cfg.max_depth, cfg.decoder_block)
+        with seeded(seed, "decoder"):
+            self.decoder = DepthDecoder(cfg.neck_dim, skips, extra, dec, cfg.num_scales,
+                                        cfg.min_depth, cfg.max_depth, cfg.decoder_block)
         for head in self.decoder.heads:
             init_depth_head(head, cfg.init_depth, cfg.min_depth, cfg.max_depth)
         if cfg.decoder_weights:
             load_depth_head_weights(self, cfg.decoder_weights)
-        self.pose_net = PoseNet(cfg.pose_channels, cfg.pose_variant, cfg.pose_translation_scale,
-                                cfg.pose_init_forward)
+        with seeded(seed, "pose_net"):
+            self.pose_net = PoseNet(cfg.pose_channels, cfg.pose_variant, cfg.pose_translation_scale,
+                                    cfg.pose_init_forward)
         self.rca_form: str = getattr(cfg, "rca_form", "exp")
         self.rca_g: float = getattr(cfg, "rca_g", 1.3938)
 
@@ -104,7 +121,8 @@ def model_config(preset: str = DEFAULT_PRESET, **overrides: Any) -> ModelConfig:
     return dataclasses.replace(ModelConfig(), **{**PRESETS[preset], "preset": preset, **overrides})
 
 
-def create_model(preset: str = DEFAULT_PRESET, **overrides: Any) -> PhysDepth:
+def create_model(preset: str = DEFAULT_PRESET, *, seed: int | None = None,
+                 **overrides: Any) -> PhysDepth:
     """Build a PhysDepth model from a preset (lite = the default, tiny, vit-tiny, vitb32, vitb16,
     convnext-t, midas) and
     ModelConfig field overrides, e.g. ``create_model("tiny", use_ppm=False)``; no name: the default preset.
@@ -113,5 +131,8 @@ def create_model(preset: str = DEFAULT_PRESET, **overrides: Any) -> PhysDepth:
     ``"timm"`` (timm's pretrained weights from the Hugging Face hub, downloaded once into its
     cache). The ``midas`` preset is the MiDaS-style backbone (ViT-B/16 at 384, the family of
     MiDaS' DPT-hybrid/large encoders); its MiDaS weights must come from a local file.
+
+    ``seed``: each submodule's weights from its own stream of that seed (see :class:`PhysDepth`);
+    None (the default): from torch's global RNG.
     """
-    return PhysDepth(model_config(preset, **overrides))
+    return PhysDepth(model_config(preset, **overrides), seed=seed)

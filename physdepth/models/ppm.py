@@ -41,6 +41,7 @@ from torch import nn
 
 from physdepth.errors import UserError
 from physdepth.models.encoders import create_timm, crop_to, pad_to_multiple
+from physdepth.rng import sub_seeded
 
 CHANNEL_SETS = ("R", "G", "B", "RG", "RB", "GB", "RGB")
 PARAM_MODES = ("fixed", "global", "pixel")
@@ -190,9 +191,12 @@ class PhysicalPriorModule(nn.Module):
         self.resolution = resolution
         self.input_stride = 2 if resolution == "half" else 1
         stages = (0, 1, 2) if resolution == "half" else (1, 2, 3)
-        self.backbone = create_timm(encoder, weights, option="model.ppm_weights",
-                                    channels=self.index, features_only=True,
-                                    out_indices=stages, in_chans=len(self.index))
+        # Each part from its own stream in a seeded build (physdepth.rng): a wide head or not
+        # leaves the backbone and the f(R) residual as they are.
+        with sub_seeded("backbone"):
+            self.backbone = create_timm(encoder, weights, option="model.ppm_weights",
+                                        channels=self.index, features_only=True,
+                                        out_indices=stages, in_chans=len(self.index))
         strides = [s * self.input_stride for s in self.backbone.feature_info.reduction()]
         if strides != [8, 16, 32]:
             raise UserError(f"ppm_encoder={encoder!r} at {resolution} resolution: its stages "
@@ -219,11 +223,14 @@ class PhysicalPriorModule(nn.Module):
         bias = (([0.0] if wide_fr else []) + ([mu_raw] if mu_mode == "pixel" else [])
                 + ([float(fixed_lambda)] if lambda_mode == "pixel" else []))
         if bias:
-            self.head = _WideHead(self.feature_channels[0], len(self.index), bias)
+            with sub_seeded("head"):
+                self.head = _WideHead(self.feature_channels[0], len(self.index), bias)
         if input_mode == "fr" and fr_head == "local":
-            self.local = LocalRadiance()
+            with sub_seeded("local"):
+                self.local = LocalRadiance()
         if input_mode == "fr" and fr_head == "trunk":
-            self.trunk = _TrunkHead(self.feature_channels[0], self.feature_channels[2])
+            with sub_seeded("trunk"):
+                self.trunk = _TrunkHead(self.feature_channels[0], self.feature_channels[2])
         if mu_mode == "global":
             self.mu_scalar = _Scalar(mu_raw)
         if lambda_mode == "global":
