@@ -111,14 +111,16 @@ def read_safetensors_header(path: str | Path, max_tensor: int = MAX_TENSOR_BYTES
         try:
             dtype, shape, (begin, stop) = entry["dtype"], entry["shape"], entry["data_offsets"]
             itemsize = _ST_ITEMSIZE[dtype]
-            if not all(isinstance(d, int) and d >= 0 for d in [*shape, begin, stop]) or stop < begin:
+            # at most 32 dimensions: math.prod over a million huge ones would run for minutes
+            if not all(isinstance(d, int) and d >= 0 for d in [*shape, begin, stop]) or stop < begin \
+                    or len(shape) > 32:
                 raise ValueError
         except (TypeError, KeyError, ValueError):
             raise UserError(f"{where}: malformed header entry (dtype / shape / data_offsets)") from None
         nbytes = math.prod(shape) * itemsize
         if nbytes != stop - begin:
-            raise UserError(f"{where}: shape {tuple(shape)} of {dtype} is {nbytes} bytes, its data "
-                            f"range {stop - begin}: refused")
+            raise UserError(f"{where}: shape {excerpt(str(tuple(shape)), 80)} of {dtype} is {_count(nbytes)} "
+                            f"bytes, its data range {_count(stop - begin)}: refused")
         if nbytes > max_tensor:
             raise UserError(f"{where}: {nbytes} bytes, over the cap of {max_tensor} for one tensor")
         total += nbytes
@@ -126,9 +128,14 @@ def read_safetensors_header(path: str | Path, max_tensor: int = MAX_TENSOR_BYTES
     if total > max_total:
         raise UserError(f"{path}: tensors total {total} bytes, over the cap of {max_total}")
     if 8 + n + end != size:
-        raise UserError(f"{bad} (its header declares {8 + n + end} bytes, the file has {size}: "
+        raise UserError(f"{bad} (its header declares {_count(8 + n + end)} bytes, the file has {size}: "
                         "truncated or padded)")
     return metadata, header
+
+
+def _count(n: int) -> str:
+    """A byte count for messages (str() refuses integers over 4300 digits)."""
+    return str(n) if n < 10**30 else "over 10**30"
 
 
 def _safetensors_config(path: Path) -> Any:
@@ -140,8 +147,8 @@ def _safetensors_config(path: Path) -> Any:
         return json.loads(metadata[CONFIG_KEY])
     except RecursionError:
         raise UserError(f"{path}: {CONFIG_KEY} metadata nests too deeply to be a config") from None
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{path}: {CONFIG_KEY} metadata is not valid JSON ({exc})") from None
+    except ValueError as exc:  # JSONDecodeError, an integer over int()'s 4300 digits
+        raise UserError(f"{path}: {CONFIG_KEY} metadata is not valid JSON ({excerpt(str(exc), 120)})") from None
 
 
 def _safetensors_tensors(path: Path) -> dict[str, torch.Tensor]:

@@ -223,6 +223,9 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
             raise ConfigError(f"{where}: cannot parse {show(value)}") from None
     if value is None and "None" in text:
         return None
+    if "None" in text and getattr(typ, "__args__", None):  # X | None, given a value: checked as X
+        typ = next(a for a in typ.__args__ if a is not type(None))
+        text = str(typ)
     if typ is bool:
         if isinstance(value, bool):
             return value
@@ -239,7 +242,10 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
                 pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {show(value)}")
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:  # an integer of 400 digits
+            raise ConfigError(f"{where}: {show(value)} is too large for a number") from None
     if text.startswith("list"):
         if not isinstance(value, (list, tuple)) or not all(isinstance(v, int) for v in value):
             raise ConfigError(f"{where}: expected a list of integers, got {show(value)}")
@@ -366,8 +372,11 @@ def config_from_dict(data: dict[str, Any], where: str = "config") -> Config:
     _check_structure(data, where)
     cfg = Config()
     model = data.get("model", {}) or {}
-    if "preset" in model:
-        apply_preset(cfg, str(model["preset"]))
+    if isinstance(model, dict) and "preset" in model:
+        try:
+            apply_preset(cfg, str(model["preset"]))
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: model.preset: {exc}") from None
     for name, values in data.items():
         if name not in ("model", "loss", "data", "train"):
             raise ConfigError(f"{where}: unknown section {show(name)} (known: model, loss, data, train)")

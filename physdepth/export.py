@@ -336,7 +336,9 @@ def read_metadata(path: Path, meta: dict[str, str]) -> ExportMetadata:
                               bool(json.loads(meta.get(META_DYNAMIC, "false"))),
                               meta.get(META_NAME) or path.stem,
                               quant if isinstance(quant, dict) or quant is None else {"mode": "int8"})
-    except (ConfigError, ValueError, TypeError) as exc:
+    except RecursionError:  # json.loads of "[[[[..." nested 100 000 deep
+        raise UserError(f"{path}: unreadable PhysDepth metadata (nested too deeply)") from None
+    except (ConfigError, ValueError, TypeError, OverflowError) as exc:  # OverflowError: int(Infinity)
         raise UserError(f"{path}: unreadable PhysDepth metadata ({exc})") from None
 
 

@@ -47,9 +47,36 @@ def check_regular_target(path: str | os.PathLike, what: str = "") -> None:
         raise UserError(f"{label}: is {kind}, expected a regular file path")
 
 
-def _prepare_parent(path: Path) -> None:
+def check_no_symlink_escape(root: str | os.PathLike, path: str | os.PathLike, what: str = "--out") -> None:
+    """Refuse (one-line UserError) an output ``path`` under ``root`` that a symbolic link would
+    send outside ``root``: any existing component below ``root`` (the file itself included) that
+    is a symlink resolving outside it. Writing there would follow the link (a folder link) or
+    replace it (a file link); neither is what a path under ``root`` means. Links that stay inside
+    ``root``, and ``root`` itself being a link, are fine."""
+    root, path = Path(os.path.abspath(root)), Path(os.path.abspath(path))
+    try:
+        rel = path.relative_to(root)
+    except ValueError:
+        raise UserError(f"{path}: lies outside {what} {root}") from None
+    real_root = os.path.realpath(root)
+    current = root
+    for part in rel.parts:
+        current = current / part
+        if os.path.islink(current):
+            target = os.path.realpath(current)
+            if os.path.commonpath([real_root, target]) != real_root:
+                raise UserError(f"{current}: is a symbolic link to {target}, outside {what} {root}; "
+                                "not followed (remove the link or choose another output path)")
+
+
+def _prepare_parent(path: Path, root: str | os.PathLike | None = None) -> None:
     """Create the destination folder; refuse a destination that exists but is not a regular
-    file (a folder, a device such as /dev/null, a FIFO)."""
+    file (a folder, a device such as /dev/null, a FIFO), or that a symlink below ``root``
+    (default: the destination's own folder) sends elsewhere."""
+    if root is None:
+        check_no_symlink_escape(path.parent, path, "the output folder")
+    else:
+        check_no_symlink_escape(root, path)
     check_regular_target(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -101,15 +128,17 @@ def _umask() -> int:
 
 
 @contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, root: str | os.PathLike | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success move it onto ``path``.
 
     The temporary name keeps the suffix, so writers that infer the format from the name
     (matplotlib, PIL) still work. On any exception the temporary file is deleted and ``path``
-    is left untouched (an older version of it survives intact).
+    is left untouched (an older version of it survives intact). ``path`` may not be a symlink
+    pointing out of its folder, nor lie behind one below ``root`` (the --out folder, when given):
+    see :func:`check_no_symlink_escape`.
     """
     path = Path(path)
-    _prepare_parent(path)
+    _prepare_parent(path, root)
     try:
         fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}",
                                         dir=path.parent)

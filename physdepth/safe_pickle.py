@@ -11,12 +11,15 @@ from __future__ import annotations
 import io
 import math
 import pickle
+import tokenize
 import zipfile
+import zlib
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
+from .config import excerpt
 from .errors import DataError
 
 # (module, name) pairs a numpy array pickle may reference; numpy 2 renamed numpy.core → numpy._core.
@@ -25,6 +28,17 @@ ALLOWED_GLOBALS = frozenset({
     ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
     ("numpy", "ndarray"), ("numpy", "dtype"),
 })
+
+
+# What reading a corrupt .npy member can raise besides OSError: numpy's header parser
+# (ValueError, SyntaxError, tokenize.TokenError), zipfile's decompression (zlib.error, EOFError,
+# BadZipFile; NotImplementedError for an unknown compression method, RuntimeError for an encrypted
+# member) and a broken pickle (UnpicklingError, and whatever a constructor given wrong arguments
+# raises: TypeError, AttributeError, KeyError, IndexError).
+NPY_ERRORS: tuple[type[BaseException], ...] = (
+    ValueError, SyntaxError, tokenize.TokenError, zlib.error, EOFError, zipfile.BadZipFile, NotImplementedError,
+    RuntimeError, pickle.UnpicklingError, TypeError, AttributeError, KeyError, IndexError, MemoryError,
+    OverflowError)
 
 
 class UnsafePickleError(DataError):
@@ -138,22 +152,27 @@ def read_npy_safely(f: IO[bytes], where: str, max_bytes: int = MAX_NPZ_MEMBER_BY
     pickle is read through a running cap."""
     try:
         shape, fortran, dtype = _read_header(f)
+        if any(d < 0 for d in shape):
+            raise DataError(f"{where}: header announces the shape {excerpt(str(tuple(shape)), 80)}, "
+                            "with a negative size")
         if not dtype.hasobject:
             nbytes = math.prod(shape) * dtype.itemsize
             if nbytes > max_bytes:
-                raise DataError(f"{where}: header announces a {tuple(shape)} {dtype} array of {nbytes} "
-                                f"bytes, over the cap of {max_bytes}")
+                size = nbytes if nbytes < 10**30 else "over 10**30"
+                raise DataError(f"{where}: header announces a {excerpt(str(tuple(shape)), 80)} "
+                                f"{excerpt(str(dtype), 60)} array of {size} bytes, over the cap of {max_bytes}")
             return _read_plain(f, tuple(shape), fortran, dtype, where)
         array = loads_numpy(_CappedReader(f, max_bytes, where))
     except UnsafePickleError as exc:
         raise UnsafePickleError(f"{where}: refused: the pickled array {exc}") from None
     except DataError:
         raise
-    except (ValueError, EOFError, pickle.UnpicklingError, TypeError, AttributeError, zipfile.BadZipFile,
-            MemoryError, OverflowError) as exc:
-        raise DataError(f"{where}: not a readable .npy array ({str(exc)[:160]})") from None
+    except NPY_ERRORS as exc:
+        detail = excerpt(str(exc) or type(exc).__name__, 160)
+        raise DataError(f"{where}: not a readable .npy array ({detail})") from None
     if not isinstance(array, np.ndarray) or array.shape != tuple(shape):
-        raise DataError(f"{where}: pickled data is not the {tuple(shape)} array its header announces")
+        raise DataError(f"{where}: pickled data is not the {excerpt(str(tuple(shape)), 80)} array its header "
+                        "announces")
     return array
 
 
@@ -175,5 +194,5 @@ def load_npz_array(path: str | Path, key: str, max_bytes: int = MAX_NPZ_MEMBER_B
                 # zipfile stops at the declared size (and checks the CRC), so at most
                 # min(file_size, max_bytes) bytes are ever decompressed.
                 return read_npy_safely(member, where, min(info.file_size, max_bytes))
-    except (OSError, zipfile.BadZipFile) as exc:
-        raise DataError(f"{path}: not a readable .npz ({str(exc)[:160]})") from None
+    except (OSError, *NPY_ERRORS) as exc:  # zf.open: unknown compression, encrypted member
+        raise DataError(f"{path}: not a readable .npz ({excerpt(str(exc) or type(exc).__name__, 160)})") from None

@@ -440,3 +440,87 @@ def test_run_from_pretrain_weights_loads_after_its_part_files_moved(tmp_path):
     loaded, loaded_cfg = load_model(tmp_path / "model.safetensors")
     assert loaded_cfg.model.decoder_weights is None and loaded_cfg.model.encoder_weights is None
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in loaded.state_dict().items())
+
+
+# ----------------------------------------------------------------- row 8: the readers' leftovers
+def test_dataset_readers_open_only_the_documented_formats(tmp_path, monkeypatch):
+    """load_rgb (every dataset reader's image loader) goes through video.check_image_format: an
+    EPS or GIF, whatever its name, is refused before PIL's decoder for it (EPS runs Ghostscript)
+    sees it; depth ground truth is read as PNG or not at all."""
+    from PIL import EpsImagePlugin, Image
+
+    from physdepth.data.folder import read_depth_png
+    from physdepth.data.sample import load_rgb
+    calls = []
+    monkeypatch.setattr(EpsImagePlugin, "Ghostscript", lambda *a, **k: calls.append(a))
+    rgb = np.full((16, 16, 3), 90, np.uint8)
+    for name, fmt in (("eps.png", "EPS"), ("anim.png", "GIF"), ("pic.jpg", "EPS")):
+        Image.fromarray(rgb).save(tmp_path / name, format=fmt)
+        with pytest.raises(DataError) as info:
+            load_rgb(tmp_path / name)
+        _one_line(info.value, name, "not a PNG, JPEG, BMP, TIFF or WebP")
+    assert calls == []
+    Image.fromarray(rgb).save(tmp_path / "ok.webp", format="WEBP")
+    assert load_rgb(tmp_path / "ok.webp").shape == (16, 16, 3)
+    Image.fromarray(np.full((16, 16), 512, np.uint16)).save(tmp_path / "000001.png", format="TIFF")
+    with pytest.raises(DataError) as info:
+        read_depth_png(tmp_path / "000001.png")
+    _one_line(info.value, "000001.png", "cannot decode depth PNG")
+    Image.fromarray(np.full((16, 16), 512, np.uint16)).save(tmp_path / "000002.png", format="PNG")
+    assert float(read_depth_png(tmp_path / "000002.png").max()) == 2.0
+
+
+@pytest.mark.parametrize("meta", [{"physdepth_config": "[" * 100_000, "physdepth_input_size": "[64, 64]"},
+                                  {"physdepth_config": "{}", "physdepth_input_size": "[Infinity, 64]"}],
+                         ids=["deep-config", "infinite-size"])
+def test_onnx_metadata_that_json_cannot_take_is_one_line(meta, tmp_path):
+    from physdepth.export import read_metadata
+    with pytest.raises(UserError) as info:
+        read_metadata(tmp_path / "m.onnx", meta)
+    _one_line(info.value, "m.onnx", "unreadable PhysDepth metadata")
+
+
+def test_data_spec_options_are_read_with_the_bounded_yaml_loader(tmp_path):
+    """A --data option is YAML (crop=[1152, 640], max_depth=40), read by the config's loader:
+    an alias bomb (no commas needed) stays text, which the reader then refuses as a value."""
+    from physdepth.data.registry import _typed, build_dataset
+    lines = ["- &a0 x"]
+    for i in range(1, 9):
+        lines += [f"- &a{i}", *[f"  - *a{i - 1}"] * 9]   # 9**8 values once expanded, in 600 bytes
+    bomb = "\n".join(lines) + "\n"
+    assert "," not in bomb and _typed(bomb) == bomb
+    assert _typed("[1152, 640]") == [1152, 640] and _typed("none") == "none" and _typed("40") == 40
+    with pytest.raises(UserError) as info:
+        build_dataset(f"nuscenes:{tmp_path},crop={bomb}", "test", 32, 64, with_sources=False)
+    _one_line(info.value, "crop: expected WIDTHxHEIGHT")
+
+
+def test_output_paths_behind_symlinks_leading_out_are_refused(tmp_path):
+    """The atomic writer (and predict's move of its staged outputs) never writes through a
+    symlink under the output folder that points outside it; links that stay inside are fine."""
+    from physdepth.commands.predict import _check_targets
+    from physdepth.io import atomic_path, check_no_symlink_escape, write_json_atomic
+    out, outside = tmp_path / "out", tmp_path / "elsewhere"
+    (out / "inner").mkdir(parents=True)
+    outside.mkdir()
+    (outside / "victim.json").write_text("keep")
+    (out / "metrics.json").symlink_to(outside / "victim.json")
+    (out / "sub").symlink_to(outside, target_is_directory=True)
+    (out / "alias").symlink_to(out / "inner", target_is_directory=True)
+    with pytest.raises(UserError) as info:
+        write_json_atomic(out / "metrics.json", {"a": 1})
+    _one_line(info.value, "metrics.json", "symbolic link", "not followed")
+    with pytest.raises(UserError) as info:
+        with atomic_path(out / "sub" / "study.json", root=out) as tmp:
+            tmp.write_text("{}")
+    _one_line(info.value, "sub", "symbolic link", "outside --out")
+    with pytest.raises(UserError) as info:
+        _check_targets(out, [Path("sub/a_depth.npy")])
+    _one_line(info.value, "sub", "outside --out")
+    assert (outside / "victim.json").read_text() == "keep"
+    assert sorted(p.name for p in outside.iterdir()) == ["victim.json"]
+    check_no_symlink_escape(out, out / "alias" / "a_depth.npy")     # a link inside --out
+    _check_targets(out, [Path("alias/a_depth.npy"), Path("new/b_depth.npy")])
+    with atomic_path(out / "alias" / "ok.json", root=out) as tmp:
+        tmp.write_text("{}")
+    assert (out / "inner" / "ok.json").read_text() == "{}"

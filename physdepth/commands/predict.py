@@ -231,12 +231,13 @@ def _staging_dir(out: Path) -> Path:
 def _check_targets(out: Path, rels: Iterable[Path]) -> None:
     """Every output path must stay under --out and land on a regular file (or nothing): a
     folder, device or FIFO in the way, or a file where a subfolder goes, is refused."""
-    from ..io import non_regular_kind
+    from ..io import check_no_symlink_escape, non_regular_kind
     root = os.path.abspath(out)
     for rel in rels:
         target = out / rel
         if os.path.commonpath([root, os.path.abspath(target)]) != root:
             raise UserError(f"{target}: lies outside --out {out}")   # a naming bug, never silently
+        check_no_symlink_escape(out, target)   # a linked subfolder or file leading out of --out
         for parent in list(rel.parents)[:-1]:   # the subfolders between --out and the file
             if (out / parent).exists() and not (out / parent).is_dir():
                 raise UserError(f"{out / parent}: is a file, expected a folder for the outputs")

@@ -15,18 +15,30 @@ import json
 import logging
 import math
 import os
+import re
 from pathlib import Path
 
 import numpy as np
 import torch
 from PIL import Image
 
+from ..config import excerpt, show
 from ..errors import DataError
 from .sample import clean_depth, load_rgb, make_sample
 from .transforms import resize_with_K
+from .triplets import check_names
 
 log = logging.getLogger(__name__)
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+_FRAME = re.compile(r"-?[0-9]{1,18}")   # ASCII digits: str.isdigit() also says yes to '²'
+
+
+def _read_text(path: Path, what: str) -> str:
+    """A small text file's content; DataError naming it when it is not UTF-8 text."""
+    try:
+        return path.read_text()
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{path}: {what} is not a text file ({excerpt(str(exc), 120)})") from None
 
 
 def read_calib(path: Path) -> np.ndarray:
@@ -35,25 +47,32 @@ def read_calib(path: Path) -> np.ndarray:
         data = json.loads(path.read_text())
     except FileNotFoundError:
         raise DataError(f"{path}: calibration file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataError(f"{path}: not valid JSON ({exc})") from exc
+    except RecursionError:
+        raise DataError(f"{path}: not valid JSON (nested too deeply)") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, an integer of 5000 digits
+        raise DataError(f"{path}: not valid JSON ({excerpt(str(exc), 120)})") from None
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read calibration file ({exc.strerror or exc})") from None
     if not isinstance(data, dict):
         raise DataError(f"{path}: expected an object with fx, fy, cx, cy")
     try:
         fx, fy, cx, cy = (float(data[k]) for k in ("fx", "fy", "cx", "cy"))
     except KeyError as exc:
         raise DataError(f"{path}: missing key {exc.args[0]!r} (need fx, fy, cx, cy)") from None
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise DataError(f"{path}: fx, fy, cx, cy must be numbers") from None
-    if not all(map(math.isfinite, (fx, fy, cx, cy))) or fx <= 0 or fy <= 0:
-        raise DataError(f"{path}: focal lengths must be positive and finite (fx={fx}, fy={fy})")
-    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float32)
+    with np.errstate(over="ignore"):  # checked in float32, as it is used: 1e-84 is 0 there, 1e39 inf
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float32)
+    if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DataError(f"{path}: focal lengths must be positive and finite and fx, fy, cx, cy within "
+                        f"float32 (fx={fx}, fy={fy}, cx={cx}, cy={cy})")
+    return K
 
 
 def read_depth_png(path: Path) -> np.ndarray:
-    """16-bit PNG (metres × 256, 0 = none) → float32 metres."""
+    """16-bit PNG (metres × 256, 0 = none) → float32 metres; PIL reads it as a PNG or not at all."""
     try:
-        with Image.open(path) as img:
+        with Image.open(path, formats=["PNG"]) as img:
             arr = np.asarray(img)
     except (OSError, SyntaxError, ValueError) as exc:
         raise DataError(f"{path}: cannot decode depth PNG ({exc})") from exc
@@ -63,21 +82,26 @@ def read_depth_png(path: Path) -> np.ndarray:
 
 
 def read_speed(path: Path) -> dict[int, float]:
-    """speed.txt → {frame: metres since previous frame}."""
+    """speed.txt → {frame: metres since previous frame}; NaN = unknown, a negative or infinite
+    distance is refused."""
     out: dict[int, float] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_read_text(path, "speed file").splitlines(), 1):
         parts = line.split("#", 1)[0].split()
         if not parts:
             continue
         try:
             if len(parts) == 1:
-                out[len(out)] = float(parts[0])
+                frame, distance = len(out), float(parts[0])
             elif len(parts) == 2:
-                out[int(parts[0])] = float(parts[1])
+                frame, distance = int(parts[0]), float(parts[1])
             else:
                 raise ValueError
         except ValueError:
-            raise DataError(f"{path}:{lineno}: expected 'metres' or 'frame metres', got {line.strip()!r}") from None
+            raise DataError(f"{path}:{lineno}: expected 'metres' or 'frame metres', got {show(line.strip())}") from None
+        if math.isinf(distance) or distance < 0:
+            raise DataError(f"{path}:{lineno}: distance {distance} m: must be a finite number of metres "
+                            ">= 0 (or nan: unknown)")
+        out[frame] = distance
     return out
 
 
@@ -86,12 +110,13 @@ def read_split(path: Path) -> list[tuple[str, int]]:
     if not path.is_file():
         raise DataError(f"{path}: split file not found")
     entries = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_read_text(path, "split file").splitlines(), 1):
         parts = line.split("#", 1)[0].split()
         if not parts:
             continue
-        if len(parts) != 2 or not parts[1].lstrip("-").isdigit():
-            raise DataError(f"{path}:{lineno}: expected '<sequence> <frame>', got {line.strip()!r}")
+        if len(parts) != 2 or not _FRAME.fullmatch(parts[1]):
+            raise DataError(f"{path}:{lineno}: expected '<sequence> <frame>', got {show(line.strip())}")
+        check_names(parts[:1], f"{path}:{lineno}")
         entries.append((parts[0], int(parts[1])))
     if not entries:
         raise DataError(f"{path}: split file lists no frames")

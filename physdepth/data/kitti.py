@@ -21,6 +21,7 @@ timestamp difference (trapezoid rule). Without OXTS files the distance is NaN.
 from __future__ import annotations
 
 import math
+import re
 import zipfile
 from datetime import datetime
 from pathlib import Path
@@ -28,13 +29,18 @@ from typing import Any
 
 import numpy as np
 
+from ..config import excerpt, show
 from ..errors import DataError
-from ..safe_pickle import load_npz_array
+from ..safe_pickle import NPY_ERRORS, load_npz_array
 from .folder import read_depth_png
-from .triplets import Entry, Line, TripletDataset, check_K, check_split, is_static, parse_size, read_lines
+from .sample import clean_depth
+from .triplets import (Entry, Line, TripletDataset, check_K, check_split, is_static, number, parse_size,
+                       read_lines)
 
 SIDES = {"l": "image_02", "r": "image_03", "2": "image_02", "3": "image_03"}
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+_FRAME = re.compile(r"[0-9]{1,18}")   # ASCII digits: str.isdigit() also says yes to '²'
+MAX_CALIB_SIZE = 100_000              # S_rect_0X: an image side in pixels
 _M2_SPLITS = {"train": "eigen_zhou/train_files.txt", "val": "eigen_zhou/val_files.txt",
               "test": "eigen/test_files.txt"}
 
@@ -44,7 +50,11 @@ def read_calib_file(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DataError(f"{path}: KITTI calibration file not found")
     out: dict[str, np.ndarray] = {}
-    for line in path.read_text().splitlines():
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{path}: KITTI calibration file is not a text file ({excerpt(str(exc), 120)})") from None
+    for line in text.splitlines():
         if ":" not in line:
             continue
         key, value = line.split(":", 1)
@@ -62,7 +72,12 @@ def camera_intrinsics(calib: dict[str, np.ndarray], cam: str, path: Path) -> tup
         raise DataError(f"{path}: missing or malformed P_rect_{cam} (need 12 numbers)")
     K = check_K(p.reshape(3, 4), f"{path} P_rect_{cam}")
     s = calib.get(f"S_rect_{cam}")
-    size = (int(round(s[0])), int(round(s[1]))) if s is not None and s.size == 2 else None
+    size = None
+    if s is not None and s.size == 2:
+        if not (np.isfinite(s).all() and (s >= 1).all() and (s <= MAX_CALIB_SIZE).all()):
+            raise DataError(f"{path}: S_rect_{cam} must be the image width and height in pixels "
+                            f"(1 to {MAX_CALIB_SIZE}), got {show(s.tolist())}")
+        size = (int(round(s[0])), int(round(s[1])))
     return K, size
 
 
@@ -71,18 +86,27 @@ def parse_timestamp(text: str) -> tuple[int, float]:
     differences keep their nanosecond digits (seconds since year 1 would lose them in a float)."""
     date, clock = text.strip().split(" ")
     hh, mm, ss = clock.split(":")
-    return datetime.strptime(date, "%Y-%m-%d").toordinal(), int(hh) * 3600.0 + int(mm) * 60.0 + float(ss)
+    try:
+        seconds = int(hh) * 3600.0 + int(mm) * 60.0 + float(ss)
+    except OverflowError:
+        seconds = math.inf
+    if not math.isfinite(seconds):
+        raise ValueError(f"time {clock!r} is not finite")
+    return datetime.strptime(date, "%Y-%m-%d").toordinal(), seconds
 
 
 def read_oxts_speed(path: Path) -> float:
     """Speed (m/s) from one OXTS file: norm of (vf, vl, vu) at fields 8, 9, 10."""
     try:
         values = [float(v) for v in path.read_text().split()]
-    except ValueError:
+    except ValueError:  # UnicodeDecodeError too
         raise DataError(f"{path}:1: OXTS line must hold 30 numbers") from None
     if len(values) < 11:
         raise DataError(f"{path}:1: OXTS line has {len(values)} numbers, need at least 11")
-    return float(math.sqrt(values[8] ** 2 + values[9] ** 2 + values[10] ** 2))
+    speed = math.hypot(values[8], values[9], values[10])  # no overflow on the way (1e200 ** 2)
+    if not math.isfinite(speed):
+        raise DataError(f"{path}:1: OXTS velocities (fields 8-10) must be finite, got {values[8:11]}")
+    return speed
 
 
 def npz_length(path: Path, key: str = "data") -> int:
@@ -95,10 +119,12 @@ def npz_length(path: Path, key: str = "data") -> int:
             shape = read(f)[0]
     except KeyError:
         raise DataError(f"{path}: no array named {key!r} (Monodepth2 stores the maps under 'data')") from None
-    except (OSError, zipfile.BadZipFile, ValueError) as exc:
-        raise DataError(f"{path}: not a readable .npz ({exc})") from None
+    except (OSError, *NPY_ERRORS) as exc:
+        raise DataError(f"{path}: not a readable .npz ({excerpt(str(exc), 160)})") from None
     if not shape:
         raise DataError(f"{path}: {key!r} is a scalar, expected one depth map per test image")
+    if any(d < 0 for d in shape):
+        raise DataError(f"{path}: {key!r} has the shape {show(shape)}, with a negative size")
     return int(shape[0])
 
 
@@ -126,10 +152,10 @@ class KittiDataset(TripletDataset):
             raise DataError(f"{self.root}: KITTI folder not found")
         self.split = check_split(split)
         if gt not in ("auto", "npz", "png", "none"):
-            raise DataError(f"gt={gt!r}: expected auto, npz, png or none")
+            raise DataError(f"gt={show(gt)}: expected auto, npz, png or none")
         self.split_file = self._find_split_file(split_file)
         self.gt_root = Path(gt_root) if gt_root else self.root
-        self.min_distance = float(min_distance)
+        self.min_distance = number(min_distance, "min_distance")
         self.condition = condition
         self._calib: dict[tuple[str, str], tuple[np.ndarray, tuple[int, int] | None]] = {}
         self._times: dict[Path, list[float] | None] = {}
@@ -143,7 +169,7 @@ class KittiDataset(TripletDataset):
         for index, line in enumerate(lines):
             self._add_entry(index, line)
         self._finish(str(self.split_file))
-        self.eval_protocol = dict(self.EVAL_PROTOCOL, max_depth=float(max_depth),
+        self.eval_protocol = dict(self.EVAL_PROTOCOL, max_depth=number(max_depth, "max_depth", positive=True),
                                   crop="garg" if self.gt_mode == "npz" else None,
                                   gt_source=self._gt_source())
 
@@ -191,7 +217,7 @@ class KittiDataset(TripletDataset):
 
     def _parse(self, line: Line) -> tuple[str, str, int, str]:
         t = line.tokens
-        ok = len(t) in (2, 3) and t[0].count("/") == 1 and t[1].isdigit() \
+        ok = len(t) in (2, 3) and t[0].count("/") == 1 and _FRAME.fullmatch(t[1]) \
             and (len(t) == 2 or t[2] in SIDES)
         if not ok:
             raise DataError(f"{line.where}: expected 'DATE/DATE_drive_XXXX_sync FRAME l|r', got {line.text!r}")
@@ -211,14 +237,18 @@ class KittiDataset(TripletDataset):
             if path.is_file():
                 times = []
                 first: tuple[int, float] | None = None
-                for lineno, text in enumerate(path.read_text().splitlines(), 1):
+                try:
+                    lines = path.read_text().splitlines()
+                except UnicodeDecodeError as exc:
+                    raise DataError(f"{path}: not a text file ({excerpt(str(exc), 120)})") from None
+                for lineno, text in enumerate(lines, 1):
                     if not text.strip():
                         continue
                     try:
                         day, sec = parse_timestamp(text)
                     except ValueError:
                         raise DataError(f"{path}:{lineno}: expected 'YYYY-MM-DD hh:mm:ss.fffffffff', "
-                                        f"got {text.strip()!r}") from None
+                                        f"got {show(text.strip())}") from None
                     first = first or (day, sec)
                     times.append((day - first[0]) * 86400.0 + sec - first[1])
             self._times[drive_dir] = times
@@ -286,4 +316,9 @@ class KittiDataset(TripletDataset):
             # Monodepth2 writes ragged maps as an object array, which needs pickle to load:
             # read it with an Unpickler that can build numpy arrays and nothing else.
             self._npz_maps = load_npz_array(self.npz_path, "data")
-        return np.asarray(self._npz_maps[entry.depth], dtype=np.float32)
+        where = f"{self.npz_path}: map {entry.depth} of 'data'"
+        try:
+            with np.errstate(over="ignore"):  # beyond float32: inf, which clean_depth drops
+                return clean_depth(np.asarray(self._npz_maps[entry.depth], dtype=np.float32), where)
+        except (TypeError, ValueError) as exc:  # an object array may hold strings, dicts, ...
+            raise DataError(f"{where} is not a depth map ({excerpt(str(exc), 120)})") from None

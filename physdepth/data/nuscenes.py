@@ -35,9 +35,10 @@ from typing import Any
 
 import numpy as np
 
+from ..config import show
 from ..errors import DataError, UserError
 from .triplets import (Entry, Line, TripletDataset, check_K, check_split, is_static, load_npy,
-                       neighbour_triplets, parse_size, read_lines)
+                       neighbour_triplets, number, parse_size, read_lines)
 
 NATIVE_SIZE = (1600, 900)
 MAX_DEPTHS = (40.0, 50.0, 60.0, 80.0)
@@ -51,13 +52,13 @@ _PROTOCOL = dict(max_depth=80.0, min_depth=1e-3, crop=None, median_scaling=True,
 
 def _check_condition(condition: str) -> str:
     if condition not in CONDITIONS:
-        raise DataError(f"condition={condition!r}: expected one of {', '.join(CONDITIONS)}")
+        raise DataError(f"condition={show(condition)}: expected one of {', '.join(CONDITIONS)}")
     return condition
 
 
 def _check_max_depth(max_depth: float) -> float:
-    if float(max_depth) not in MAX_DEPTHS:
-        raise DataError(f"max_depth={max_depth}: nuScenes protocols use 40, 50, 60 or 80 m")
+    if number(max_depth, "max_depth") not in MAX_DEPTHS:
+        raise DataError(f"max_depth={show(max_depth)}: nuScenes protocols use 40, 50, 60 or 80 m")
     return float(max_depth)
 
 

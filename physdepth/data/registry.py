@@ -27,23 +27,37 @@ class DataSpec:
 def parse_spec(spec: str) -> DataSpec:
     """Parse and validate a data spec; the error names the spec and what is wrong."""
     if ":" not in spec:
-        raise UserError(f"--data {spec!r}: expected KIND:WHERE with KIND one of {', '.join(KINDS)} "
+        raise UserError(f"--data {_quote(spec)}: expected KIND:WHERE with KIND one of {', '.join(KINDS)} "
                         "(e.g. synth:night or folder:/path/to/data)")
     kind, rest = spec.split(":", 1)
     if kind not in KINDS:
-        raise UserError(f"--data {spec!r}: unknown data kind {kind!r} (known: {', '.join(KINDS)})")
+        raise UserError(f"--data {_quote(spec)}: unknown data kind {_quote(kind)} (known: {', '.join(KINDS)})")
     location, *opts = rest.split(",")
     options = []
     for opt in opts:
         if "=" not in opt:
-            raise UserError(f"--data {spec!r}: option {opt!r} must be key=value")
+            raise UserError(f"--data {_quote(spec)}: option {_quote(opt)} must be key=value")
         k, v = opt.split("=", 1)
         options.append((k.strip(), v.strip()))
     if not location:
-        raise UserError(f"--data {spec!r}: missing {'condition' if kind == 'synth' else 'folder'} after '{kind}:'")
-    if kind != "synth" and not Path(location).is_dir():
-        raise UserError(f"--data {spec!r}: folder {location} does not exist")
+        raise UserError(f"--data {_quote(spec)}: missing {'condition' if kind == 'synth' else 'folder'} "
+                        f"after '{kind}:'")
+    if kind != "synth" and not _is_dir(location):
+        raise UserError(f"--data {_quote(spec)}: folder {_quote(location)} does not exist")
     return DataSpec(kind, location, tuple(options))
+
+
+def _quote(spec: str) -> str:
+    """The spec for messages: quoted, at most 200 characters."""
+    from ..config import excerpt
+    return excerpt(repr(spec), 200)
+
+
+def _is_dir(location: str) -> bool:
+    try:
+        return Path(location).is_dir()
+    except OSError:  # a name too long for the file system
+        return False
 
 
 def _reader(kind: str):
@@ -63,10 +77,14 @@ def _reader(kind: str):
 
 
 def _typed(value: str) -> Any:
+    """An option's value as YAML (numbers, lists, none), read with the config's bounded loader
+    (no alias bombs, no deep nesting); text that is not YAML stays text."""
     import yaml
+
+    from ..config import ConfigError, _BoundedLoader
     try:
-        return yaml.safe_load(value)
-    except yaml.YAMLError:
+        return yaml.load(value, Loader=_BoundedLoader)  # noqa: S506 - a SafeLoader
+    except (yaml.YAMLError, ConfigError, RecursionError):
         return value
 
 
@@ -89,7 +107,10 @@ def build_dataset(spec: str, split: str, height: int, width: int, with_sources: 
         return reader(parsed.location, split=split, height=height, width=width,
                       with_sources=with_sources, **options)
     except TypeError as exc:
-        raise UserError(f"--data {spec!r}: {exc}") from None
+        raise UserError(f"--data {_quote(spec)}: {exc}") from None
+    except OSError as exc:  # an option naming a path the file system refuses (too long, no access)
+        from ..config import excerpt
+        raise UserError(f"--data {_quote(spec)}: {excerpt(str(exc), 200)}") from None
 
 
 def default_protocol(spec: str) -> dict[str, Any]:
@@ -102,6 +123,10 @@ def default_protocol(spec: str) -> dict[str, Any]:
     # A depth cap chosen in the spec (e.g. robotcar:DIR,max_depth=40) is the evaluation cap too.
     for key in ("max_depth", "min_depth"):
         if key in parsed.option_dict:
-            proto[key] = float(parsed.option_dict[key])
+            from .triplets import number
+            try:
+                proto[key] = number(_typed(parsed.option_dict[key]), key, positive=True)
+            except UserError as exc:
+                raise UserError(f"--data {_quote(spec)}: {exc}") from None
     proto["dataset"] = spec
     return proto

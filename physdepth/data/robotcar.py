@@ -22,19 +22,22 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..config import excerpt, show
 from ..errors import DataError
 from .triplets import (Entry, Line, TripletDataset, check_K, check_split, is_static, load_npy,
-                       neighbour_triplets, parse_size, read_chunks)
+                       neighbour_triplets, number, parse_size, read_chunks)
 
 NIGHT_SCENE = "2014-12-16-18-44-24"
 DAY_SCENE = "2014-12-09-13-21-02"
 NATIVE_SIZE = (1280, 960)
 MAX_DEPTHS = (40.0, 50.0, 60.0, 80.0)
+_TIMESTAMP = re.compile(r"[0-9]{1,20}")   # ASCII digits: str.isdigit() also says yes to '²'
 
 
 class VisualOdometry:
@@ -45,17 +48,23 @@ class VisualOdometry:
         self.path = path
         self.cum: dict[int, tuple[int, float]] = {}  # timestamp → (run id, metres since run start)
         rows = []
-        with path.open(newline="") as f:
-            for lineno, row in enumerate(csv.reader(f), 1):
-                if not row or row[0].strip().startswith("source"):
-                    continue
-                try:
-                    a, b = int(row[0]), int(row[1])
-                    step = math.sqrt(sum(float(v) ** 2 for v in row[2:5]))
-                except (ValueError, IndexError):
-                    raise DataError(f"{path}:{lineno}: expected 'source_timestamp,destination_timestamp,"
-                                    f"x,y,z,roll,pitch,yaw', got {','.join(row)!r}") from None
-                rows.append((min(a, b), max(a, b), step))
+        lineno = 0
+        try:
+            with path.open(newline="") as f:
+                for lineno, row in enumerate(csv.reader(f), 1):
+                    if not row or row[0].strip().startswith("source"):
+                        continue
+                    try:
+                        a, b = int(row[0]), int(row[1])
+                        step = math.hypot(*(float(v) for v in row[2:5])) if len(row) >= 5 else math.nan
+                        if not math.isfinite(step):
+                            raise ValueError
+                    except (ValueError, IndexError):
+                        raise DataError(f"{path}:{lineno}: expected 'source_timestamp,destination_timestamp,"
+                                        f"x,y,z,roll,pitch,yaw' (finite numbers), got {show(','.join(row))}") from None
+                    rows.append((min(a, b), max(a, b), step))
+        except (UnicodeDecodeError, csv.Error) as exc:
+            raise DataError(f"{path}:{lineno + 1}: not a CSV text file ({excerpt(str(exc), 120)})") from None
         run = -1
         for early, late, step in sorted(rows, key=lambda r: r[1]):
             if early not in self.cum:
@@ -72,8 +81,8 @@ class VisualOdometry:
 
 
 def _timestamp(line: Line, token: str) -> int:
-    if not token.isdigit():
-        raise DataError(f"{line.where}: expected a timestamp (digits), got {token!r} in {line.text!r}")
+    if not _TIMESTAMP.fullmatch(token):
+        raise DataError(f"{line.where}: expected a timestamp (digits), got {show(token)} in {line.text!r}")
     return int(token)
 
 
@@ -102,10 +111,10 @@ class RobotCarDataset(TripletDataset):
             raise DataError(f"{self.scene_dir}: RobotCar scene folder not found (expected ROOT/{scene}/)")
         self.scene = self.scene_dir.name
         self.split = check_split(split)
-        if float(max_depth) not in MAX_DEPTHS:
-            raise DataError(f"max_depth={max_depth}: RobotCar protocols use 40, 50, 60 or 80 m")
+        if number(max_depth, "max_depth") not in MAX_DEPTHS:
+            raise DataError(f"max_depth={show(max_depth)}: RobotCar protocols use 40, 50, 60 or 80 m")
         self.condition = condition or {NIGHT_SCENE: "night", DAY_SCENE: "day"}.get(self.scene, "unknown")
-        self.min_distance = float(min_distance)
+        self.min_distance = number(min_distance, "min_distance")
         k_path = self.scene_dir / "intrinsic.npy"
         if not k_path.is_file():
             raise DataError(f"{k_path}: RobotCar intrinsics not found")

@@ -19,14 +19,17 @@ def load_rgb(path: str | Path) -> np.ndarray:
     """Read an image file as float32 RGB (H, W, 3) in [0, 1].
 
     Grayscale, palette, RGBA (alpha dropped) and 16-bit images are converted (the file's
-    content decides the format, not its extension); unreadable, empty, smaller than 8×8 or
-    larger than MAX_PIXELS files raise DataError naming the file.
+    content decides the format, not its extension); only the documented formats are opened
+    (physdepth.video.IMAGE_FORMATS: PNG, JPEG, BMP, TIFF, WebP); unreadable, empty, other
+    formats, smaller than 8×8 or larger than MAX_PIXELS files raise DataError naming the file.
     """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: image file not found")
     if path.stat().st_size == 0:
         raise DataError(f"{path}: image file is empty (0 bytes)")
+    from ..video import check_image_format
+    check_image_format(path)  # only the documented formats (README): no other PIL decoder sees the file
     try:
         with Image.open(path) as img:
             w, h = img.size

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..config import excerpt, show
 from ..errors import DataError
 from .sample import clean_depth, load_rgb, make_sample
 from .transforms import center_crop_box, crop_intrinsics, resize_with_K, scale_intrinsics
@@ -30,6 +31,16 @@ log = logging.getLogger(__name__)
 
 CHUNK_BREAK = "-----"
 SPLITS = ("train", "val", "test")
+# Longest name a list file may give (a file name's limit, NAME_MAX): a longer one can only fail,
+# and the file system says so with an OSError from every is_file() check.
+MAX_NAME_BYTES = 255
+
+
+def check_names(tokens: Sequence[str], where: str) -> None:
+    """Refuse (DataError at `where`) a list-file token longer than MAX_NAME_BYTES."""
+    for token in tokens:
+        if len(token.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES:
+            raise DataError(f"{where}: name {excerpt(repr(token), 60)} is longer than {MAX_NAME_BYTES} bytes")
 
 
 @dataclass(frozen=True)
@@ -46,7 +57,8 @@ class Line:
 
     @property
     def text(self) -> str:
-        return " ".join(self.tokens)
+        """The line for messages (shortened to 120 characters)."""
+        return excerpt(" ".join(self.tokens), 120)
 
 
 def read_chunks(path: Path, what: str = "split file") -> tuple[list[list[Line]], int]:
@@ -74,6 +86,7 @@ def read_chunks(path: Path, what: str = "split file") -> tuple[list[list[Line]],
         if not body:
             commented += stripped.startswith("#")
             continue
+        check_names(body, f"{path}:{lineno}")
         chunks[-1].append(Line(path, lineno, tuple(body)))
     return [c for c in chunks if c], commented
 
@@ -94,19 +107,38 @@ def parse_size(value: Any, what: str) -> tuple[int, int] | None:
         parts = list(value) if isinstance(value, Sequence) else [value]
     try:
         w, h = (int(p) for p in parts)
-    except (TypeError, ValueError):
-        raise DataError(f"{what}: expected WIDTHxHEIGHT (e.g. 1152x640) or none, got {value!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise DataError(f"{what}: expected WIDTHxHEIGHT (e.g. 1152x640) or none, got {show(value)}") from None
     if w <= 0 or h <= 0:
-        raise DataError(f"{what}: width and height must be positive, got {w}x{h}")
+        raise DataError(f"{what}: width and height must be positive, got {show(w)}x{show(h)}")
     return w, h
+
+
+def number(value: Any, what: str, positive: bool = False) -> float:
+    """A numeric reader option (`min_distance=`, `max_depth=`) as a float; DataError naming it
+    when it is not a number (or, with `positive`, not a positive finite one)."""
+    try:
+        out = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise DataError(f"{what}={excerpt(repr(value), 80)}: expected a number") from None
+    if positive and not 0 < out < math.inf:
+        raise DataError(f"{what}={out}: expected a positive number")
+    return out
 
 
 def check_K(K: np.ndarray, where: str) -> np.ndarray:
     """A 3×3 (or 4×4 / 3×4 homogeneous) intrinsics array → float32 3×3, refusing bad focal lengths."""
-    K = np.asarray(K, dtype=np.float64)
+    try:
+        K = np.asarray(K)
+        if K.dtype.kind not in "biuf":  # strings, dates, records, complex, objects
+            raise TypeError(K.dtype)
+        K = K.astype(np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{where}: intrinsics must be a 3x3 matrix of numbers, got {excerpt(str(exc), 80)}") from None
     if K.ndim != 2 or K.shape[0] < 3 or K.shape[1] < 3:
         raise DataError(f"{where}: intrinsics must be a 3x3 matrix, got shape {K.shape}")
-    K = K[:3, :3].astype(np.float32)
+    with np.errstate(over="ignore"):  # beyond float32: inf, refused below
+        K = K[:3, :3].astype(np.float32)
     if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise DataError(f"{where}: intrinsics need positive finite focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}")
     return K
