@@ -22,6 +22,7 @@ COMMANDS = {
     "ablate": "train and evaluate the paper's ablation rows at equal budget",
     "demo": "local web demo (Gradio): depth, d_R, fog slider with AbsRel vs beta, depth video",
     "pretrain": "train the base network and the PPM on day-time depth: a local pretrained start",
+    "cache": "show (info) or delete (clear) the on-disk cache of rendered synthetic samples",
 }
 
 

@@ -130,6 +130,11 @@ class DataConfig:
     augment_attenuation: bool = False          # Model B of tab:blds_ablation
     augment_max_beta: float = 0.05
     flip: bool = True                          # training: mirror half the samples left-right (K follows)
+    # Synthetic data: rendered samples kept on disk and read back by later epochs and runs
+    # (physdepth/data/render_cache.py). None: $PHYSDEPTH_CACHE_DIR, else $XDG_CACHE_HOME or
+    # ~/.cache, /physdepth/render; "": no cache. `physdepth cache info | clear`.
+    cache_dir: str | None = None
+    cache_max_gb: float = 2.0                  # the cache's bound; least recently used files go first
 
 
 @dataclass

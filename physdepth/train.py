@@ -418,8 +418,10 @@ class PhysDepthModule(L.LightningModule):
     # ------------------------------------------------------------------ data
     def _dataset(self, split: str, with_sources: bool, num_samples: int):
         d = self.cfg.data
+        from .data.render_cache import resolve_cache_dir
         return build_dataset(d.spec, split, d.height, d.width, with_sources=with_sources,
-                             num_samples=num_samples, seed=self.cfg.train.seed)
+                             num_samples=num_samples, seed=self.cfg.train.seed,
+                             cache_dir=resolve_cache_dir(d.cache_dir), cache_max_gb=d.cache_max_gb)
 
     def train_dataloader(self):
         d, t = self.cfg.data, self.cfg.train

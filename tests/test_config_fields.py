@@ -926,6 +926,33 @@ def test_flip_mirrors_the_samples_the_flip_stream_picks(samples):
     assert torch.equal(seen[False], batch["image"])
 
 
+@covers("data.cache_dir", "data.cache_max_gb")
+def test_cache_dir_and_cache_max_gb_keep_rendered_samples_on_disk(tmp_path, monkeypatch, samples):
+    from physdepth.errors import UserError
+    monkeypatch.setenv("PHYSDEPTH_CACHE_DIR", str(tmp_path / "default"))
+
+    def npz(root: Path) -> int:
+        return len(list(root.rglob("*.npz")))
+    default = lit()._dataset("train", True, 2)
+    assert same_sample_dict(default[0], samples[0]) and npz(tmp_path / "default") == 1
+    own = lit(f"data.cache_dir={tmp_path / 'own'}")._dataset("train", True, 2)
+    own[0], own[1]
+    assert npz(tmp_path / "own") == 2 and npz(tmp_path / "default") == 1
+    assert same_sample_dict(own[0], samples[0])                       # read back, bit for bit
+    tiny = lit(f"data.cache_dir={tmp_path / 'tiny'}", "data.cache_max_gb=1e-9")._dataset("train", True, 2)
+    tiny[0], tiny[1]
+    assert npz(tmp_path / "tiny") == 0                                # past the bound: evicted
+    off = lit("data.cache_dir=")._dataset("train", True, 2)
+    assert off.cache is None and same_sample_dict(off[0], samples[0])
+    with pytest.raises(UserError, match="data.cache_max_gb=-1"):
+        lit("data.cache_max_gb=-1")._dataset("train", True, 2)
+
+
+def same_sample_dict(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(
+        torch.equal(a[k], b[k]) if isinstance(a[k], torch.Tensor) else a[k] == b[k] for k in a)
+
+
 # ============================================================================ train
 @covers("train.lr")
 def test_lr_is_the_rate_of_the_network_weights(base_lit):

@@ -90,8 +90,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{run_dir}: already holds checkpoints; pass --resume to continue it or choose another --out")
     # Open the training data first: a bad dataset is refused before anything is written.
     from ..data.registry import build_dataset
+    from ..data.render_cache import resolve_cache_dir
     build_dataset(cfg.data.spec, "train", cfg.data.height, cfg.data.width, with_sources=True,
-                  num_samples=cfg.data.train_samples, seed=cfg.train.seed)
+                  num_samples=cfg.data.train_samples, seed=cfg.train.seed,
+                  cache_dir=resolve_cache_dir(cfg.data.cache_dir), cache_max_gb=cfg.data.cache_max_gb)
     print(f"physdepth train: preset {cfg.model.preset}, data {cfg.data.spec}, "
           f"{cfg.data.width}x{cfg.data.height}, batch {cfg.data.batch_size}, {cfg.train.max_steps} steps "
           f"→ {run_dir}")
@@ -150,6 +152,7 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
     import numpy as np
 
     from ..data.registry import build_dataset, default_protocol
+    from ..data.render_cache import resolve_cache_dir
     from ..eval.evaluate import Protocol, evaluate, format_table
     from ..inference import load
     from ..io import write_json_atomic
@@ -162,7 +165,8 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
     try:
         dataset = build_dataset(cfg.data.spec, "test", cfg.data.height, cfg.data.width,
                                 with_sources=False, num_samples=cfg.data.test_samples,
-                                seed=cfg.train.seed)
+                                seed=cfg.train.seed, cache_dir=resolve_cache_dir(cfg.data.cache_dir),
+                                cache_max_gb=cfg.data.cache_max_gb)
     except UserError as exc:
         print(f"no test split to evaluate on ({exc})")
         return {}

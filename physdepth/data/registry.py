@@ -89,19 +89,25 @@ def _typed(value: str) -> Any:
 
 
 def build_dataset(spec: str, split: str, height: int, width: int, with_sources: bool = True,
-                  num_samples: int | None = None, seed: int = 0):
+                  num_samples: int | None = None, seed: int = 0, cache_dir: str | Path | None = None,
+                  cache_max_gb: float | None = None):
     """Build the dataset named by `spec` for `split` at (height, width).
 
     `num_samples` sizes the synthetic sets (ignored by real data); `seed` offsets the synthetic
-    world so runs can be repeated on other scenes.
+    world so runs can be repeated on other scenes. `cache_dir` keeps the synthetic world's
+    rendered samples on disk there, at most `cache_max_gb` (None: render every time;
+    physdepth/data/render_cache.py); real data is read from its files anyway.
     """
     parsed = parse_spec(spec)
     options = {k: _typed(v) for k, v in parsed.options}
     if parsed.kind == "synth":
+        from .render_cache import DEFAULT_MAX_GB
         from .synthetic import SyntheticDataset
+        cache = {} if cache_dir is None else dict(
+            cache_dir=cache_dir, cache_max_gb=DEFAULT_MAX_GB if cache_max_gb is None else cache_max_gb)
         return SyntheticDataset(condition=parsed.location, split=split,
                                 num_samples=num_samples or 64, height=height, width=width,
-                                seed=seed, with_sources=with_sources, **options)
+                                seed=seed, with_sources=with_sources, **{**cache, **options})
     reader = _reader(parsed.kind)
     try:
         return reader(parsed.location, split=split, height=height, width=width,

@@ -22,6 +22,11 @@ from ..errors import UserError
 from .synth_scene import (CAR, CURB, FACADE, GROUND_Y, POLE, ROAD, SIDEWALK, SKY, Hits,
                           Street)
 
+# The synthetic world's version: bump it whenever a change makes any rendered sample differ
+# (scene, shading, sensor, sampling). The on-disk render cache (physdepth/data/render_cache.py)
+# keys on it, and on a digest of the render code besides, so a stale sample is never served.
+WORLD_VERSION = 1
+
 WAVELENGTHS_NM = np.array([650.0, 550.0, 450.0])
 RAYLEIGH_RATIO = (550.0 / WAVELENGTHS_NM) ** 4          # β_c / β_550 for a λ⁻⁴ scatterer
 SODIUM = np.array([1.0, 0.48, 0.08])                     # high-pressure sodium lamp, RGB

@@ -18,6 +18,7 @@ test setting; a warning is logged).
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +27,7 @@ import torch
 
 from ..errors import UserError
 from .folder import write_calib, write_frame, write_sequence_meta, write_split
+from .render_cache import DEFAULT_MAX_GB, RenderCache, RenderedSample
 from .sample import make_sample
 from .synth_render import (CONDITIONS, Condition, get_condition, glare, rain_streaks, sensor, shade,
                            splat_emitters)
@@ -128,10 +130,15 @@ class SyntheticDataset(torch.utils.data.Dataset):
     Sample i is a fresh street: target frame t and sources [t−1, t+1] (with_sources), K at
     (height, width), distance = [metres t−1→t, metres t→t+1], depth = z-depth GT (0 = sky).
     Holds only plain values, so it pickles into DataLoader workers; every item is built lazily.
+
+    ``cache_dir``: keep rendered samples on disk there and read them back instead of rendering
+    again (physdepth/data/render_cache.py: bit-identical, atomic, bounded by ``cache_max_gb``);
+    None (the default): render every time.
     """
 
     def __init__(self, condition: str = "night", split: str = "train", num_samples: int = 1000,
-                 height: int = 96, width: int = 320, seed: int = 0, with_sources: bool = True):
+                 height: int = 96, width: int = 320, seed: int = 0, with_sources: bool = True,
+                 cache_dir: str | os.PathLike | None = None, cache_max_gb: float = DEFAULT_MAX_GB):
         get_condition(condition)
         _split_code(split)
         _check_size(height, width)
@@ -139,6 +146,7 @@ class SyntheticDataset(torch.utils.data.Dataset):
             raise UserError(f"synthetic num_samples must be a positive integer, got {num_samples!r}")
         self.condition, self.split, self.num_samples = condition, split, int(num_samples)
         self.height, self.width, self.seed, self.with_sources = height, width, int(seed), with_sources
+        self.cache = RenderCache(cache_dir, cache_max_gb) if cache_dir is not None else None
 
     def __len__(self) -> int:
         return self.num_samples
@@ -146,6 +154,21 @@ class SyntheticDataset(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < self.num_samples:
             raise IndexError(f"synthetic sample {index} out of range (0 … {self.num_samples - 1})")
+        if self.cache is None:
+            return self._sample(self._render(index), index)
+        # Everything the pixels depend on besides the world's version (a new render parameter
+        # must join this key).
+        key = dict(condition=self.condition, split=self.split, seed=self.seed, height=self.height,
+                   width=self.width, frames=3 if self.with_sources else 1)
+        path = self.cache.path(key, index)
+        rendered = self.cache.load(path, self.height, self.width, 2 if self.with_sources else 0)
+        if rendered is None:
+            rendered = self._render(index)
+            self.cache.store(path, rendered)
+        return self._sample(rendered, index)
+
+    def _render(self, index: int) -> RenderedSample:
+        """Render sample ``index``: target, sources t−1 / t+1 (with_sources), GT, K, distances."""
         code = _split_code(self.split)
         street, poses, dist = scene_for((self.seed, code, int(index)), 3)
         if not self.with_sources:
@@ -153,12 +176,14 @@ class SyntheticDataset(torch.utils.data.Dataset):
         fr = render_frames(street, poses, self.height, self.width, self.condition,
                            (self.seed, code, int(index), _cond_code(self.condition)), dist, clean=False)
         if self.with_sources:
-            image, sources, distance = fr.rgb[1], [fr.rgb[0], fr.rgb[2]], [float(dist[1]), float(dist[2])]
-            depth = fr.depth[1]
-        else:
-            image, sources, distance, depth = fr.rgb[0], [], [], fr.depth[0]
-        return make_sample(image, sources, fr.K, distance, depth, self.condition,
-                           f"synth-{self.split}/{index:06d}")
+            return RenderedSample(fr.rgb[1], np.stack([fr.rgb[0], fr.rgb[2]]), fr.depth[1], fr.K,
+                                  np.array([dist[1], dist[2]], dtype=np.float64))
+        return RenderedSample(fr.rgb[0], np.zeros((0, self.height, self.width, 3), np.float32),
+                              fr.depth[0], fr.K, np.zeros(0, np.float64))
+
+    def _sample(self, r: RenderedSample, index: int) -> dict:
+        return make_sample(r.image, list(r.sources), r.K, [float(d) for d in r.distance], r.depth,
+                           self.condition, f"synth-{self.split}/{index:06d}")
 
 
 def assign_splits(n_sequences: int, splits: tuple[str, ...]) -> dict[str, list[int]]:
