@@ -4,11 +4,13 @@ metrics.json says what it was determined by.
 All runs are `python -m physdepth train` processes on one thread, as a user runs them (a run's
 numbers must not depend on what earlier tests left in this process), sharing one reference:
 - clean: seed 3, uninterrupted, with the test evaluation that writes metrics.json;
-- killed: the same, SIGKILLed once a checkpoint at step >= 4 exists, then --resume'd to the end:
-  it must reach the same step and the same weights (data order is a pure function of (seed,
-  step); the optimizer and RNG state come from the checkpoint);
-- same seed, a DataLoader worker and validation after every step: not a bit may change;
+- killed: the same seed, but loading data in a DataLoader worker and validating after every
+  step, SIGKILLed once a checkpoint at step >= 4 exists, then --resume'd to the end: it must
+  reach the same step and, to the bit, the same weights and losses (data order is a pure
+  function of (seed, step); the optimizer and RNG state come from the checkpoint; neither the
+  worker nor a validation pass draws from the training's random streams);
 - another seed: the weights must change.
+Four processes in two rounds of two: (killed, clean), then (resume, other seed).
 """
 from __future__ import annotations
 
@@ -72,10 +74,11 @@ def _wait_for_checkpoint(proc: subprocess.Popen, ckpts: Path, min_step: int, tim
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict:
-    """Every run of the module, two processes at a time: (clean, killed), resume, (B, C)."""
+    """Every run of the module, two processes at a time: (killed, clean), then (resume, other)."""
     tmp = tmp_path_factory.mktemp("determinism")
-    clean, killed, same, other = (tmp / n for n in ("clean", "killed", "same", "other"))
-    a, b = _start(killed, "--no-eval"), _start(clean)
+    clean, killed, other = (tmp / n for n in ("clean", "killed", "other"))
+    killed_flags = ("--no-eval", "data.num_workers=1", "train.val_every=1")
+    a, b = _start(killed, *killed_flags), _start(clean)
     procs = [a, b]
     try:
         seen = _wait_for_checkpoint(a, killed / "checkpoints", 4, timeout=180)
@@ -86,20 +89,18 @@ def runs(tmp_path_factory) -> dict:
                                 if p.suffix == ".ckpt"},
                       "stray": [p.name for p in (killed / "checkpoints").iterdir() if p.suffix != ".ckpt"],
                       "weights": (killed / "model.safetensors").exists()}
-        resumed = _start(killed, "--no-eval", "--resume")
+        resumed = _start(killed, *killed_flags, "--resume")
         procs.append(resumed)
-        _finish(resumed)
         _finish(b)
-        c, d = (_start(same, "--no-eval", "data.num_workers=1", "train.val_every=1"),
-                _start(other, "--no-eval", "train.seed=4"))
-        procs += [c, d]
-        _finish(c)
+        d = _start(other, "--no-eval", "train.seed=4")
+        procs.append(d)
+        _finish(resumed)
         _finish(d)
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
-    return {"clean": clean, "killed": killed, "same": same, "other": other, "after_kill": after_kill}
+    return {"clean": clean, "killed": killed, "other": other, "after_kill": after_kill}
 
 
 def _weights(run: Path) -> dict[str, torch.Tensor]:
@@ -140,6 +141,8 @@ def test_sigkill_leaves_only_complete_checkpoints(runs):
 
 @pytest.mark.slow
 def test_sigkill_then_resume_matches_uninterrupted_run(runs):
+    """Bit-identical, although the killed run also loaded its data in a worker process and
+    validated after every step, and was killed and resumed."""
     killed, clean = runs["killed"], runs["clean"]
     assert _step_of(killed / "checkpoints" / "last.ckpt") == MAX_STEPS
     assert _step_of(clean / "checkpoints" / "last.ckpt") == MAX_STEPS
@@ -150,28 +153,24 @@ def test_sigkill_then_resume_matches_uninterrupted_run(runs):
     start = _weights_at_init()
     moved = max(float((wb[k].float() - start[k].float()).abs().max()) for k in wb if k in start)
     assert moved > 1e-4  # training changed the weights, so equality below means something
-    worst = max(float((wa[k].float() - wb[k].float()).abs().max()) for k in wa)
-    assert worst <= 1e-5, f"resumed weights differ from the uninterrupted run by up to {worst:g}"
+    differ = [k for k in wa if not torch.equal(wa[k], wb[k])]
+    assert not differ, f"{len(differ)} tensors differ from the uninterrupted run, e.g. {differ[:3]}"
     # The log from before the kill is kept beside the resumed one, so the run's curve is whole.
     def steps(path: Path) -> set[int]:
         with open(path) as f:
             return {int(row["step"]) for row in csv.DictReader(f) if row.get("step")}
     before, after = steps(killed / "logs" / "metrics.part1.csv"), steps(killed / "logs" / "metrics.csv")
     assert before and after and min(before) < min(after) and max(after) >= MAX_STEPS - 1
-    # ... and the losses logged after the resume are the uninterrupted run's, to the digit.
-    resumed = dict(_losses(killed))
-    assert resumed and all(resumed[s] == loss for s, loss in _losses(clean) if s in resumed)
-
-
-@pytest.mark.slow
-def test_same_seed_and_threads_give_identical_weights_and_losses(runs):
-    """Bit-identical, although this run loads data in a worker process and validates after every
-    step (a validation pass must not draw from the RNG the training step's flips use)."""
-    wa, wb = _weights(runs["clean"]), _weights(runs["same"])
-    assert wa.keys() == wb.keys()
-    assert all(torch.equal(wa[k], wb[k]) for k in wa)
-    la, lb = _losses(runs["clean"]), _losses(runs["same"])
-    assert len(la) == MAX_STEPS and la == lb
+    # ... and every loss logged, before the kill and after the resume, is the uninterrupted
+    # run's, to the digit.
+    def losses(path: Path) -> dict[int, str]:
+        with open(path, newline="") as f:
+            return {int(r["step"]): r["train/loss"] for r in csv.DictReader(f) if r.get("train/loss")}
+    logged = {**losses(killed / "logs" / "metrics.part1.csv"), **losses(killed / "logs" / "metrics.csv")}
+    uninterrupted = dict(_losses(clean))
+    assert len(uninterrupted) == MAX_STEPS and logged.keys() <= uninterrupted.keys()
+    assert {s for s in uninterrupted if s >= min(after)} <= logged.keys()   # nothing lost after the resume
+    assert all(uninterrupted[s] == loss for s, loss in logged.items())
 
 
 @pytest.mark.slow

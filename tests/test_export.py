@@ -38,7 +38,7 @@ def _small_config() -> Config:
     return cfg
 
 
-def _briefly_trained(cfg: Config, steps: int = 20) -> PhysDepth:
+def _briefly_trained(cfg: Config, steps: int = 30) -> PhysDepth:
     """A PhysDepth fitted for a few Adam steps to the ground-truth depth of four synthetic frames
     (log-depth L1). Untrained, the heads predict ~10 m everywhere, so any runtime would match
     it to a fraction of a per cent; trained, the depth spans metres to tens of metres."""

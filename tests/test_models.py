@@ -163,7 +163,10 @@ def test_mu_and_lambda_modes_are_separate() -> None:
     assert torch.equal(out.mu, torch.full((2, 1, 64, 96), 0.2))
     assert torch.equal(out.lam, torch.full((2, 1, 64, 96), 0.5))
     assert not out.mu.requires_grad and not out.lam.requires_grad
-    assert fixed.head is None and fixed.local is not None     # f(R): local tone curve + residual
+    # f(R) at the default: R plus a residual from the trunk (no per-pixel tone curve, no wide head)
+    assert fixed.trunk is not None and fixed.head is None and fixed.local is None
+    local = PhysicalPriorModule(mu_mode="fixed", lambda_mode="fixed", fr_head="local")
+    assert local.head is None and local.local is not None and local.trunk is None   # tone curve + residual
 
     glob = PhysicalPriorModule(mu_mode="global", lambda_mode="global", fixed_mu=0.2, fixed_lambda=0.5)
     out = glob(x)
