@@ -18,7 +18,15 @@ import pytest
 import torch
 from PIL import Image
 
-gr = pytest.importorskip("gradio", reason="gradio not installed (pip install -e '.[demo]')")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _gradio():
+    """gradio is imported when this module's tests run, not when it is collected: every xdist
+    worker collects every module, and importing gradio alone takes ~9 s of CPU."""
+    pytest.importorskip("gradio", reason="gradio not installed (pip install -e '.[demo]')")
+
+
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium not installed (pip install -e '.[demo]')")
 
 from physdepth.demo import core  # noqa: E402

@@ -22,14 +22,23 @@ import pytest
 import torch
 from PIL import Image
 
-gr = pytest.importorskip("gradio", reason="gradio not installed (pip install -e '.[demo]')")
-gradio_client = pytest.importorskip("gradio_client", reason="gradio_client not installed (comes with gradio)")
 
-import httpx  # noqa: E402  (a gradio dependency)
-from gradio_client import Client, handle_file  # noqa: E402
-from gradio_client.utils import QueueError  # noqa: E402
 
-from physdepth.demo import app as demo_app  # noqa: E402
+@pytest.fixture(scope="module", autouse=True)
+def _gradio():
+    """gradio is imported when this module's tests run, not when it is collected: every xdist
+    worker collects every module, and importing gradio alone takes ~9 s of CPU."""
+    pytest.importorskip("gradio", reason="gradio not installed (pip install -e '.[demo]')")
+    pytest.importorskip("gradio_client", reason="gradio_client not installed (comes with gradio)")
+    global demo_app
+    from physdepth.demo import app
+    demo_app = app
+
+
+demo_app = None   # physdepth.demo.app (it imports gradio), set by _gradio
+
+
+
 from physdepth.demo import core  # noqa: E402
 from physdepth.errors import UserError  # noqa: E402
 
@@ -88,6 +97,9 @@ def server(tmp_path, monkeypatch):
 
 
 def test_concurrent_clients_are_answered_or_refused_and_leave_nothing(server, monkeypatch):
+    import httpx  # a gradio dependency
+    from gradio_client import Client, handle_file
+    from gradio_client.utils import QueueError
     demo, url, gradio_dir, tmp = server
     sessions: core.SessionFolders = demo.physdepth_sessions
     gate, entered = threading.Event(), threading.Event()
