@@ -35,6 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import table, write_results  # noqa: E402
+from physdepth.reproducibility import git_state  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -65,13 +66,6 @@ def _tree_bytes(root: Path) -> int:
             except FileNotFoundError:
                 pass
     return total
-
-
-def _git_commit() -> dict[str, object]:
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, timeout=20).stdout.strip()
-    dirty = [line for line in git("status", "--porcelain", "--", "physdepth", "bench/demo_load.py").splitlines()]
-    return {"commit": git("rev-parse", "HEAD"), "dirty_paths": dirty}
 
 
 def _photo(path: Path, rng: np.random.Generator, h: int, w: int) -> Path:
@@ -301,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
           and sessions_after == 0 and counts.get("refused (type)", 0) == 1)
     print(f"\nevery request answered or clearly refused, nothing left: {'yes' if ok else 'NO'}")
     if not args.no_write:
-        path = write_results("demo_load", {"git": _git_commit(), "config": config, "results": results,
+        path = write_results("demo_load", {"code": git_state(), "config": config, "results": results,
                                            "all_answered_or_refused": ok,
                                            "records": records})
         print(f"wrote {path}")

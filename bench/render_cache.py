@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from bench.common import RESULTS, machine  # noqa: E402
 from physdepth.data.render_cache import usage, world_version  # noqa: E402
+from physdepth.reproducibility import git_state  # noqa: E402
 from physdepth.data.synthetic import SyntheticDataset  # noqa: E402
 
 
@@ -119,6 +120,7 @@ def main() -> None:
         "render": summary("render"), "cold": summary("cold"), "warm": summary("warm"),
         "load_avg_1min": {"before": load_before[0], "after": load_after[0]},
         "machine": machine(),
+        "code": git_state(),
     }
     result["speedup_wall"] = result["render"]["ms_wall_median"] / result["warm"]["ms_wall_median"]
     result["speedup_cpu"] = (result["render"]["ms_cpu_median"]
