@@ -35,6 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import table, write_results  # noqa: E402
+from physdepth.demo.core import tree_bytes  # noqa: E402
 from physdepth.reproducibility import git_state  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,17 +56,6 @@ def _proc_kib(pid: int, key: str) -> int:
     except (OSError, ValueError):
         pass
     return 0
-
-
-def _tree_bytes(root: Path) -> int:
-    total = 0
-    for dirpath, _, names in os.walk(root):
-        for n in names:
-            try:
-                total += os.lstat(os.path.join(dirpath, n)).st_size
-            except FileNotFoundError:
-                pass
-    return total
 
 
 def _photo(path: Path, rng: np.random.Generator, h: int, w: int) -> Path:
@@ -216,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         hung = sum(t.is_alive() for t in threads)
         rss_hwm_kib = _proc_kib(server.pid, "VmHWM")
         sessions = gradio_dir / "physdepth-sessions"
-        during_bytes = _tree_bytes(sessions)
+        during_bytes = tree_bytes(sessions)
 
         # Session end: closing a client ends its heartbeat, and gradio's unload removes its folder.
         t_close = time.perf_counter()
@@ -225,9 +215,9 @@ def main(argv: list[str] | None = None) -> int:
         while any(sessions.iterdir()) and time.perf_counter() - t_close < 30:
             time.sleep(0.2)
         unload_s = time.perf_counter() - t_close
-        sessions_after = _tree_bytes(sessions)
+        sessions_after = tree_bytes(sessions)
         folders_after = len(list(sessions.iterdir()))
-        gradio_before_stop = _tree_bytes(gradio_dir)
+        gradio_before_stop = tree_bytes(gradio_dir)
     finally:
         if server.poll() is None:
             server.send_signal(signal.SIGINT)   # the demo's own Ctrl+C path (sessions removed)
@@ -237,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
                 server.kill()
                 server.wait()
         log.close()
-    gradio_after_stop = _tree_bytes(gradio_dir)
+    gradio_after_stop = tree_bytes(gradio_dir)
 
     leaks = [r for r in records if str(work) in str(r["text"]) or "/tmp/" in str(r["text"])]
     counts: dict[str, int] = {}

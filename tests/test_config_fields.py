@@ -44,6 +44,7 @@ from physdepth.models.encoders import HierarchicalEncoder, ViTEncoder
 from physdepth.models.physdepth import PhysDepth, model_config
 from physdepth.models.ppm import F_EPS, _softplus_inverse, _WideHead
 from physdepth.models.weights import depth_head_state, save_weights, timm_state_dict
+from global_state import restored_global_state
 
 pytestmark = pytest.mark.usefixtures("one_thread")   # tests/conftest.py
 
@@ -150,22 +151,9 @@ def n_params(module: nn.Module) -> int:
 
 @pytest.fixture(autouse=True)
 def _restore_global_state():
-    """make_trainer sets torch's deterministic-algorithms flag (and CUBLAS_WORKSPACE_CONFIG),
-    fit seeds every RNG (and sets PL_* variables): put all of it back after each test."""
-    det = torch.are_deterministic_algorithms_enabled()
-    warn = torch.is_deterministic_algorithms_warn_only_enabled()
-    env = {k: os.environ.get(k) for k in ("CUBLAS_WORKSPACE_CONFIG", "PL_GLOBAL_SEED", "PL_SEED_WORKERS")}
-    rng = torch.get_rng_state(), random.getstate(), np.random.get_state()
-    yield
-    torch.use_deterministic_algorithms(det, warn_only=warn)
-    for key, value in env.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
-    torch.set_rng_state(rng[0])
-    random.setstate(rng[1])
-    np.random.set_state(rng[2])
+    """Put back what make_trainer and fit change in the process (tests/global_state.py), after each test."""
+    with restored_global_state():
+        yield
 
 
 @pytest.fixture(scope="module")

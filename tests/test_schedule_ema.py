@@ -31,6 +31,7 @@ from physdepth.cli import main
 from physdepth.config import Config, apply_overrides, apply_preset
 from physdepth.errors import UserError
 from physdepth.train import PhysDepthModule, lr_factor
+from global_state import restored_global_state
 
 pytestmark = pytest.mark.usefixtures("one_thread")   # tests/conftest.py
 
@@ -83,19 +84,8 @@ class Stop(Exception):
 @pytest.fixture(scope="module", autouse=True)
 def _restore_global_state():
     """fit seeds every RNG, sets torch's deterministic flag and PL_* variables: put them back."""
-    det, warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
-    env = {k: os.environ.get(k) for k in ("CUBLAS_WORKSPACE_CONFIG", "PL_GLOBAL_SEED", "PL_SEED_WORKERS")}
-    rng = torch.get_rng_state(), random.getstate(), np.random.get_state()
-    yield
-    torch.use_deterministic_algorithms(det, warn_only=warn)
-    for key, value in env.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
-    torch.set_rng_state(rng[0])
-    random.setstate(rng[1])
-    np.random.set_state(rng[2])
+    with restored_global_state():
+        yield
 
 
 def recording(mp: pytest.MonkeyPatch, log: list[dict], shift: dict[int, float] | None = None,
