@@ -1,0 +1,561 @@
+"""Write BENCHMARKS.md from the JSON records in bench/results/ and the prose in
+bench/benchmarks_template.md.
+
+    python bench/make_benchmarks.py            # writes BENCHMARKS.md at the repository root
+    python bench/make_benchmarks.py --out X    # writes X instead
+    python bench/make_benchmarks.py --check    # exit 1 when BENCHMARKS.md is not what it would write
+
+The template is markdown; a line that is exactly ``{{name}}`` is replaced by the table ``name``
+(one function below each), built from the records only. Every table names its record file.
+Standard library only: nothing here imports physdepth, so moving the package's modules cannot
+break it. The experiment's tables reproduce bench/decide_report.py's (read from
+bench/results/decide_summary.json, which holds the run records and references it used).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parent
+ROOT = BENCH.parent
+RESULTS = BENCH / "results"
+TEMPLATE = BENCH / "benchmarks_template.md"
+OUTPUT = ROOT / "BENCHMARKS.md"
+
+HOST = "ResNet-18 (Monodepth2)"                       # the latency reference of candidates.json
+LITE = "mobilenetv4_conv_small + dw + PPM half"       # the `lite` preset as a candidate
+SPLITS = ("night", "fog", "night-fog")                # the experiment's test splits
+
+# Two-sided 95 % Student-t quantiles by degrees of freedom (the same table the report uses).
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+
+
+def load(name: str) -> dict:
+    return json.loads((RESULTS / name).read_text(encoding="utf-8"))
+
+
+def record(*names: str) -> str:
+    return "Record: " + ", ".join(f"`bench/results/{n}`" for n in names) + "."
+
+
+def table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
+
+
+def mean_ci(values: list[float]) -> tuple[float, float | None]:
+    """Mean and the half-width of its 95 % t-interval (sample std, ddof = 1); None for n < 2."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, None
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    return mean, _T95.get(n - 1, 1.96) * sd / math.sqrt(n)
+
+
+def mean_sd(values: list[float], digits: int = 3) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{statistics.fmean(values):.{digits}f} ± {statistics.stdev(values):.{digits}f}"
+
+
+def met(ok: bool) -> str:
+    return "met" if ok else "**missed**"
+
+
+def rel(v: float) -> str:
+    """A relative error: in % from 0.1 % up, else in scientific notation."""
+    return f"{v * 100:.2g} %" if v >= 1e-3 else f"{v:.1e}"
+
+
+def ms(v: float) -> str:
+    return f"{v:.0f}" if v >= 100 else f"{v:.1f}"
+
+
+# --------------------------------------------------------------------------- speed and cost
+
+def machine() -> list[str]:
+    m = load("candidates.json")["machine"]
+    return [f"Machine of the speed records: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
+            f"Python {m['python']}. {record('candidates.json')}"]
+
+
+def candidates() -> list[str]:
+    d = load("candidates.json")
+    by = {r["model"]: r for r in d["rows"]}
+    rows = []
+    for name, r in by.items():
+        if name.endswith("(no PPM)"):
+            continue
+        ppm = name != HOST
+        label = f"**{name}** (`lite`)" if name == LITE else name
+        rows.append([label, ms(r["ms"]), f"{r['vs host']:.2f}",
+                     f"{r['PPM share'] * 100:.0f} %" if ppm else "–",
+                     f"+{r['PPM overhead'] * 100:.0f} %" if ppm else "–",
+                     f"{r['GFLOPs']:.2f}", f"{r['params M']:.2f}"])
+    h, w = d["size"]
+    return ([f"{h}×{w}, batch 1, {d['threads']} thread, median of {d['repeats']} interleaved rounds, "
+             f"{d['date']}. {record('candidates.json')}", ""]
+            + table(["model", "ms", "vs ResNet-18 host", "PPM share", "PPM overhead", "GFLOPs",
+                     "params M (no pose net)"], rows))
+
+
+def accuracy_latency() -> list[str]:
+    d = load("accuracy_latency.json")
+    rows = []
+    for r in d["rows"]:
+        if not r["seeds"]:
+            continue
+        per = ", ".join(f"{r['per_seed'][str(s)]:.3f}" for s in r["seeds"])
+        acc = (f"{r['abs_rel']:.3f} ± {r['abs_rel_std']:.3f} ({per})" if len(r["seeds"]) > 1
+               else f"{r['abs_rel']:.3f}")
+        if r["model"] == "tiny":
+            delta, verdict = "–", "reference"
+        elif r.get("delta") is not None:
+            delta, verdict = f"{r['delta']:+.3f} ± {r['delta_ci95']:.3f}", r["verdict"]
+        else:
+            delta, verdict = "–", "one seed: no verdict"
+        label = f"**{r['model']}** (`lite`)" if r["model"] == LITE else r["model"]
+        rows.append([label, ms(r["ms"]), f"{r['vs_host']:.2f}", len(r["seeds"]), acc, delta, verdict])
+    return ([f"{record('accuracy_latency.json')} Per-run records: `bench/results/speed/*.json`.", ""]
+            + table(["model", "ms (B=1, 192×640)", "vs host", "seeds",
+                     "night test abs_rel, mean ± sample std (per seed)",
+                     "vs tiny: paired Δ ± 95 %", "verdict"], rows))
+
+
+def runtimes() -> list[str]:
+    tiny, lite = load("runtime.json"), load("runtime_lite.json")
+    lrows = {r["runtime"]: r for r in lite["rows"]}
+
+    def err(r: dict) -> str:
+        if r["runtime"] == "eager fp32":
+            return "–"
+        return f"{rel(r['median_rel_err'])} / {rel(r['max_rel_err'])}"
+    rows = []
+    for r in tiny["rows"]:
+        q = lrows[r["runtime"]]
+        rows.append([r["runtime"], ms(r["median_ms"]), f"{r['vs_eager_fp32']:.2f}", err(r),
+                     ms(q["median_ms"]), f"{q['vs_eager_fp32']:.2f}", err(q)])
+    return ([f"{tiny['height']}×{tiny['width']}, batch {tiny['batch']}, {tiny['threads']} thread, "
+             f"median of {tiny['rounds']} rounds. tiny: {tiny['notes']['weights'].split(' (')[0]} "
+             f"weights; lite: {lite['notes']['weights'].split(' (')[0]} weights. Error: relative depth "
+             f"error against eager fp32, median / max. {record('runtime.json', 'runtime_lite.json')}", ""]
+            + table(["runtime", "tiny ms", "vs eager", "tiny error", "lite ms", "vs eager", "lite error"],
+                    rows))
+
+
+def train_step() -> list[str]:
+    d = load("train_step.json")
+    rows = [[("`lite`: " + r["model"]) if r["model"] == LITE else r["model"], f"{r['params_M']:.2f}",
+             ms(r["median_ms"]), f"{r['vs_resnet18']:.2f}"] for r in d["rows"]]
+    data = [[r["what"], ms(r["ms"]), f"{r['of_step'] * 100:.1f} %"] for r in d["data"]]
+    return ([f"Batch 4, 96×320, {d['threads']} thread, {d['date']}. {record('train_step.json')}", ""]
+            + table(["model", "params M", "median ms", "vs ResNet-18 host"], rows) + ["", "Data loading, `lite`:", ""]
+            + table(["what", "ms", "of a step"], data))
+
+
+def presets() -> list[str]:
+    d = load("inference_presets.json")
+    by = defaultdict(dict)
+    for r in d["rows"]:
+        by[r["preset"]][r["model"]] = r
+    rows = []
+    for preset, rs in by.items():
+        w, wo = rs[preset], rs[f"{preset} (no PPM)"]
+        rows.append([preset, f"{w['params_M']:.0f}", ms(w["median_ms"]), ms(wo["median_ms"]),
+                     f"{(w['median_ms'] / wo['median_ms'] - 1) * 100:+.0f} %", f"{w['vs_resnet18']:.1f}×"])
+    return ([f"192×640, batch 1, {d['threads']} thread, 2 rounds on a loaded machine, {d['date']}. "
+             f"{record('inference_presets.json')}", ""]
+            + table(["preset", "params M (with PPM)", "with PPM ms", "without PPM ms", "PPM overhead",
+                     "with PPM vs ResNet-18"], rows))
+
+
+def synthetic() -> list[str]:
+    d = load("synthetic.json")
+    by = defaultdict(dict)
+    for r in d["results"]:
+        by[r["condition"]][(r["height"], r["width"])] = r
+    sizes = sorted({k for v in by.values() for k in v})
+    rows = [[c] + [x for s in sizes for x in (ms(v[s]["ms_per_sample_cpu"]), f"{v[s]['samples_per_s_per_core']:.2f}")]
+            for c, v in by.items()]
+    head = ["condition"] + [x for h, w in sizes for x in (f"{w}×{h} CPU ms / sample", "samples / s / core")]
+    return [f"One core (CPU time), a sample = 3 frames. {record('synthetic.json')}", ""] + table(head, rows)
+
+
+def study_cost() -> list[str]:
+    d = load("study.json")
+    c, s = d["config"], d["seconds_median"]
+    n = d["n_eval_passes_seconds"]
+    rows = [["all levels of an image in one call (library default)", f"{s['study batched']:.2f}", f"{d['ratio_batched_vs_n_passes']:.2f}×"],
+            ["chunks of 4 levels (`--level-batch 4`)", f"{s['study chunked']:.2f}", f"{d['ratio_chunked_vs_n_passes']:.2f}×"],
+            ["one level per call", f"{s['study per level']:.2f}", f"{d['ratio_per_level_vs_n_passes']:.2f}×"],
+            [f"{c['levels']} evaluation passes", f"{n:.2f}", "1.00×"]]
+    return ([f"{c['images']} images at {c['height']}×{c['width']}, {c['levels']} β levels, {c['threads']} thread, "
+             f"median of {c['repeats']}. {record('study.json')}", ""]
+            + table(["study mode", "seconds", f"vs {c['levels']} passes"], rows))
+
+
+def video_memory() -> list[str]:
+    d = load("video_memory.json")
+    rows = [[r["frames"], r["video_out"], r["mp4 frames"], r["wall s"], r["frames/s"], r["peak RSS MiB"]]
+            for r in d["rows"]]
+    return ([f"`physdepth predict CLIP`, peak RSS of the whole process, a random-weight tiny model at 64×96 on a "
+             f"shared machine (frame rates are not speeds). {record('video_memory.json')}", ""]
+            + table(["frames", "video_out", "frames in the MP4", "wall s", "frames/s", "peak RSS MiB"], rows))
+
+
+def demo_load() -> list[str]:
+    d = load("demo_load.json")
+    r, c = d["results"], d["config"]
+    k, p = r["counts"], r["photo_latency_s"]
+    failed = r["requests"] - sum(k.values()) + r["hung_clients"]
+    row = [r["requests"], k.get("answered", 0), k.get("refused (busy)", 0), k.get("refused (type)", 0), failed,
+           f"{p['p50']:.1f} / {p['p90']:.1f} / {p['max']:.1f}", f"{r['video_latency_s']:.1f}",
+           f"{r['server_rss_idle_mib']:.0f} / {r['server_rss_peak_mib']:.0f}", r["session_bytes_after_close"]]
+    before, after = r["loadavg_1min_before_after"]
+    return ([f"{c['clients']} clients, queue bound {c['max_queue']}, model: {c['model']}; code "
+             f"{d['code']['commit'][:7]}, {d['date']}, load average {before:.1f} before, {after:.1f} after. "
+             f"{record('demo_load.json')}", ""]
+            + table(["requests", "answered", "refused busy", "refused by type", "failed / hung",
+                     "photo p50 / p90 / max s", "video s", "server RSS idle / peak MiB",
+                     "session bytes after close"], [row]))
+
+
+def render_cache() -> list[str]:
+    d = load("render_cache.json")
+    row = ["ms per sample (wall, median)", ms(d["render"]["ms_wall_median"]), ms(d["cold"]["ms_wall_median"]),
+           ms(d["warm"]["ms_wall_median"]), f"{d['speedup_wall']:.0f}×"]
+    return ([f"One main-job sample ({d['size']}, {d['condition']}, {d['bytes_per_sample'] / 1000:.0f} kB on disk), "
+             f"{d['render']['n']} rounds, code {d['code']['commit'][:7]}. {record('render_cache.json')}", ""]
+            + table(["", "render", "render + write (cold)", "read back (warm)", "render / warm"], [row]))
+
+
+def main_job() -> list[str]:
+    d = load("main_job_seeds.json")
+    keys = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"]
+    fmt = {"sq_rel": 2, "rmse": 2}
+    rows = []
+    for seed, r in d["per_seed"].items():
+        rows.append([seed] + [f"{r['mean'][k]:.{fmt.get(k, 3)}f}" for k in keys]
+                    + [f"{r['record']['wall_s']['train'] / 60:.0f}", r["record"]["git"]["commit"][:7]])
+    o = d["over_seeds"]
+    rows.append([f"mean ± std ({o['abs_rel']['n']} seeds)"]
+                + [f"{o[k]['mean']:.{fmt.get(k, 3)}f} ± {o[k]['std']:.{fmt.get(k, 3)}f}" for k in keys] + ["", ""])
+    return ([f"`{d['command']}`, {d['date']}. {record('main_job_seeds.json')}", ""]
+            + table(["seed"] + keys + ["train min", "code"], rows))
+
+
+# --------------------------------------------------------------------------- targets
+
+def targets() -> list[str]:
+    cand = {r["model"]: r for r in load("candidates.json")["rows"]}
+    acc = {r["model"]: r for r in load("accuracy_latency.json")["rows"]}
+    rt = {r["runtime"]: r for r in load("runtime.json")["rows"]}
+    rl = {r["runtime"]: r for r in load("runtime_lite.json")["rows"]}
+    ts = load("train_step.json")
+    step = {r["model"]: r for r in ts["rows"]}
+    data = {r["what"]: r for r in ts["data"]}
+    study = load("study.json")
+    flops = load("flops.json")["targets"][0]
+    lite, tiny = cand[LITE], cand["tiny"]
+    rows = []
+
+    def add(target: str, value: str, ok: bool, src: str) -> None:
+        rows.append([target, value, met(ok), f"`{src}`"])
+
+    add("default (`lite`) inference ≤ 0.5× ResNet-18 host, 192×640, B=1",
+        f"{lite['vs host']:.2f}× (tiny {tiny['vs host']:.2f}×)", lite["vs host"] <= 0.5, "candidates.json")
+    add("PPM share of the default's time ≤ 25 %", f"{lite['PPM share'] * 100:.0f} %",
+        lite["PPM share"] <= 0.25, "candidates.json")
+    a = acc[LITE]
+    add("default's night accuracy within tiny's seed spread", f"{a['abs_rel']:.3f} vs {acc['tiny']['abs_rel']:.3f}; "
+        f"paired {a['delta']:+.3f} ± {a['delta_ci95']:.3f}", a["verdict"] == "within spread", "accuracy_latency.json")
+    best = min((r for k, r in rl.items() if k not in ("eager fp32", "bf16 autocast")), key=lambda r: r["vs_eager_fp32"])
+    add("an optimised runtime ≤ 0.6× eager fp32 (`lite`)", f"{best['runtime']} {best['vs_eager_fp32']:.2f}×",
+        best["vs_eager_fp32"] <= 0.6, "runtime_lite.json")
+    best_t = min((r for k, r in rt.items() if k not in ("eager fp32", "bf16 autocast")), key=lambda r: r["vs_eager_fp32"])
+    add("an optimised runtime ≤ 0.6× eager fp32 (tiny)", f"{best_t['runtime']} {best_t['vs_eager_fp32']:.2f}×",
+        best_t["vs_eager_fp32"] <= 0.6, "runtime.json")
+    add("ONNX Runtime fp32 ≤ 0.8× eager", f"tiny {rt['ORT fp32']['vs_eager_fp32']:.2f}×, lite {rl['ORT fp32']['vs_eager_fp32']:.2f}×",
+        max(rt["ORT fp32"]["vs_eager_fp32"], rl["ORT fp32"]["vs_eager_fp32"]) <= 0.8, "runtime*.json")
+    parity = max(rt["ORT fp32"]["max_rel_err"], rl["ORT fp32"]["max_rel_err"])
+    add("ONNX fp32 parity ≤ 1e-3 relative (max)", f"{parity:.1e}", parity <= 1e-3, "runtime*.json")
+    add("int8 median depth error ≤ 2 % (tiny, trained weights)", f"{rt['ORT int8']['median_rel_err'] * 100:.2f} %",
+        rt["ORT int8"]["median_rel_err"] <= 0.02, "runtime.json")
+    s = step[LITE]
+    add("default training step ≤ 1.0× ResNet-18 host, 96×320, batch 4", f"{s['vs_resnet18']:.2f}×",
+        s["vs_resnet18"] <= 1.0, "train_step.json")
+    wait = data["wait in next(loader), num_workers=1 (mean)"]
+    add("data loading < 5 % of a step (mean wait, 1 worker)", f"{wait['of_step'] * 100:.1f} %",
+        wait["of_step"] < 0.05, "train_step.json")
+    render = data["render one batch of 4 (main process, no overlap)"]["ms"] / 4 / s["median_ms"]
+    add("one synthetic sample < 20 % of a `lite` step", f"{render * 100:.0f} %", render < 0.2, "train_step.json")
+    add("study over N levels ≤ 1.1× N evaluations (default)", f"{study['ratio_batched_vs_n_passes']:.2f}×",
+        study["ratio_batched_vs_n_passes"] <= 1.1, "study.json")
+    add("study over N levels ≤ 1.1× N evaluations (`--level-batch 4`)", f"{study['ratio_chunked_vs_n_passes']:.2f}×",
+        study["ratio_chunked_vs_n_passes"] <= 1.1, "study.json")
+    add("tiny inference ≥ 50 % of GEMM peak (192×640, B=1)", flops["value"], flops["verdict"].lower() == "met",
+        "flops.json")
+    return table(["target", "result", "verdict", "record"], rows)
+
+
+# --------------------------------------------------------------------------- the experiment
+
+def ceiling() -> list[str]:
+    d = load("physics_ceiling.json")
+    rows = [[c, f"{v['constant_abs_rel']:.3f}", f"{v['exp']['spearman']:+.3f}", f"{v['exp']['abs_rel']:.3f}",
+             f"{v['exp']['abs_rel_any_sign']:.3f}", f"{v['koschmieder']['spearman']:+.3f}",
+             f"{v['koschmieder']['abs_rel']:.3f}"] for c, v in d.items()]
+    return ([f"Best global inversion fitted to each test split's ground truth ({d['night']['images']} images), "
+             f"f(R) = R. {record('physics_ceiling.json')}", ""]
+            + table(["condition", "constant map", "Beer–Lambert: Spearman(−ln R, d)", "ceiling abs_rel (μ > 0)",
+                     "fit of either sign", "Koschmieder: Spearman(−ln(A − R), d)", "ceiling abs_rel"], rows))
+
+
+def pretrain() -> list[str]:
+    d = load("pretrain/pretrain.json")
+    b = d["budget"]
+    before, after = d["day_val_abs_rel_before"], d["day_val_abs_rel_after"]
+    rows = [[f"base network ({d['encoder']}, RGB)", f"{before['base']:.3f}", f"{after['base']:.3f}"],
+            [f"PPM ({d['ppm_encoder']}, red channel)", f"{before['ppm']:.3f}", f"{after['ppm']:.3f}"]]
+    return ([f"{b['steps']} steps at {b['width']}×{b['height']}, batch {b['batch_size']}, lr {b['lr']}, "
+             f"{b['condition']} world (street seed {b['world_seed']}), {d['wall_seconds']:.0f} s wall, "
+             f"{d['cpu_seconds']:.0f} CPU s, {d['threads']} thread. {record('pretrain/pretrain.json')}", ""]
+            + table(["", "day val abs_rel before", "after"], rows))
+
+
+def _fmt(values: list, signed: bool = False) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "–"
+    mean, half = mean_ci(values)
+    text = f"{mean:+.3f}" if signed else f"{mean:.3f}"
+    return text if half is None else f"{text} ± {half:.3f}"
+
+
+def _test(r: dict, split: str):
+    if split == r["condition"]:
+        return r["test"]["abs_rel"]
+    return r.get("transfer", {}).get(split, {}).get("abs_rel")
+
+
+def _d_r(r: dict):
+    return r.get("d_r", {}).get("test", {}).get("abs_rel")
+
+
+def _reference(label: str) -> str:
+    return "base (scratch)" if "(scratch)" in label else "base"
+
+
+def _bases(by_label: dict) -> dict:
+    return {name: {r["seed"]: r for r in by_label.get(name, [])} for name in ("base", "base (scratch)")}
+
+
+def _commit(r: dict):
+    return (r.get("code") or {}).get("commit")
+
+
+def _same_code(a: dict, b: dict) -> bool:
+    return _commit(a) is not None and _commit(a) == _commit(b)
+
+
+def _per_seed(rows: list, reference: dict) -> str:
+    pairs = sorted((r["seed"], r["test"]["abs_rel"] - reference[r["seed"]]) for r in rows if r["seed"] in reference)
+    return "per seed: " + ", ".join(f"s{seed} {d:+.3f}" for seed, d in pairs)
+
+
+def verdict(deltas: list, against: str = "base") -> str:
+    if len(deltas) < 2:
+        return f"one seed ({deltas[0]:+.3f}): no verdict" if deltas else "no paired seed"
+    mean, half = mean_ci(deltas)
+    if mean + half < 0:
+        return f"better than {against}: {mean:+.3f} ± {half:.3f} (interval below 0)"
+    if mean - half > 0:
+        return f"worse than {against}: {mean:+.3f} ± {half:.3f} (interval above 0)"
+    return f"not distinguishable from {against}: {mean:+.3f} ± {half:.3f} (interval spans 0)"
+
+
+def _transfer_table(cond: str, by_label: dict) -> list[str]:
+    bases = _bases(by_label)
+    out = [f"Trained on {cond}, each row minus base on the same seed, every split (95 % t-interval "
+           "of each comparison on its own, not corrected for the many comparisons):", "",
+           "| row | pairs | " + " | ".join(f"Δ {s}" for s in SPLITS) + " |",
+           "|---|---|" + "---|" * len(SPLITS)]
+    for label, rs in by_label.items():
+        ref = bases[_reference(label)]
+        paired = [r for r in rs if r["seed"] in ref]
+        if label in bases or not paired:
+            continue
+        cells = []
+        for split in SPLITS:
+            deltas = [_test(r, split) - _test(ref[r["seed"]], split) for r in paired
+                      if _test(r, split) is not None and _test(ref[r["seed"]], split) is not None]
+            cell = _fmt(deltas, signed=True)
+            if len(deltas) > 1 and verdict(deltas).startswith(("better", "worse")):
+                cell = f"**{cell}**"
+            cells.append(cell)
+        out.append(f"| {label} | {len(paired)} | " + " | ".join(cells) + " |")
+    return out + [""] if len(out) > 4 else []
+
+
+def _pooled(rows: dict) -> list[str]:
+    def pooled_deltas(label: str) -> list:
+        out = []
+        for by_label in rows.values():
+            ref = _bases(by_label)[_reference(label)]
+            out += [r["test"]["abs_rel"] - ref[r["seed"]]["test"]["abs_rel"]
+                    for r in by_label.get(label, []) if r["seed"] in ref]
+        return out
+    labels = [label for label in dict.fromkeys(lb for by in rows.values() for lb in by)
+              if label not in ("base", "base (scratch)") and sum(label in by for by in rows.values()) > 1]
+    lines = [f"- {label}, pooled over {', '.join(c for c, by in rows.items() if label in by)} "
+             f"({len(d)} pairs; not a planned test): {verdict(d, _reference(label))}"
+             for label in labels if len(d := pooled_deltas(label)) > 1]
+    return ["Pooled over the training conditions:", "", *lines, ""] if lines else []
+
+
+def experiment() -> list[str]:
+    """The tables of bench/decide_report.py (physics_report.format_physics_report), from the
+    records and references held in decide_summary.json and the start in pretrained_zero_shot.json."""
+    summary = load("decide_summary.json")
+    shots = load("pretrained_zero_shot.json")
+    refs = summary["references"]
+    start = {c: v["test"] for c, v in shots.items()}
+    rows: dict = defaultdict(lambda: defaultdict(list))
+    for r in summary["results"]:
+        if r["table"] == "physics":
+            rows[r["condition"]][r["label"]].append(r)
+    lines = ["Values are the mean over seeds ± the half-width of the 95 % t-interval (sample std, "
+             "ddof = 1); one value: one seed. Test abs_rel with median scaling, 48 test images a split. "
+             "A seed marked * resumed from a checkpoint after a break; training continues exactly "
+             "(tests/test_determinism.py), but in the runs made so far the curve logged before the break was lost. "
+             "A Δ marked † pairs runs scored by different code versions (or one with no recorded version): "
+             "not a like-for-like pair.", ""]
+    for cond, by_label in rows.items():
+        head = " | ".join(f"test {s}" for s in SPLITS)
+        lines += [f"#### Trained on {cond}", "",
+                  f"| row | seeds | {head} | d_R test ({cond}) | Cov | Δ vs base ({cond}, same seed) |",
+                  "|---|---|" + "---|" * len(SPLITS) + "---|---|---|"]
+        bases = _bases(by_label)
+        base = {seed: r["test"]["abs_rel"] for seed, r in bases["base"].items()}
+        verdicts = []
+        for label, rs in by_label.items():
+            ref_rows = bases[_reference(label)]
+            ref = {seed: r["test"]["abs_rel"] for seed, r in ref_rows.items()}
+            deltas = [r["test"]["abs_rel"] - ref[r["seed"]] for r in rs if r["seed"] in ref]
+            is_ref = label in bases
+            delta = "reference" if is_ref else (_fmt(deltas, signed=True) if deltas else "–")
+            if any(r["seed"] in ref and not _same_code(r, ref_rows[r["seed"]]) for r in rs) and not is_ref:
+                delta += " †"
+            cells = " | ".join(_fmt([_test(r, s) for r in rs]) for s in SPLITS)
+            seeds = ",".join(str(r["seed"]) + ("*" if r.get("resumed") else "") for r in sorted(rs, key=lambda r: r["seed"]))
+            cov = _fmt([r["study"]["score"] for r in rs if r["study"].get("n_scored", 1)])
+            lines.append(f"| {label} | {seeds} | {cells} | {_fmt([_d_r(r) for r in rs])} | {cov} | {delta} |")
+            if not is_ref and deltas:
+                against = _reference(label)
+                verdicts.append(f"- {label} (vs {against}): {verdict(deltas, against)}"
+                                + (f"; {_per_seed(rs, ref)}" if len(deltas) > 1 else ""))
+            if label == "base (scratch)" and any(r["seed"] in base for r in rs):
+                start_deltas = [r["test"]["abs_rel"] - base[r["seed"]] for r in rs if r["seed"] in base]
+                verdicts.append("- base (scratch) vs base from the pretrained start: "
+                                f"{verdict(start_deltas, 'the started base')}"
+                                + (f"; {_per_seed(rs, base)}" if len(start_deltas) > 1 else ""))
+        for name, ref_table in (("constant depth", refs["constant"]), ("dark-channel prior (no training)", refs["dcp"]),
+                                ("day-pretrained start, before self-supervision", start)):
+            cells = " | ".join(f"{ref_table[s]['abs_rel']:.3f}" if s in ref_table else "–" for s in SPLITS)
+            lines.append(f"| *{name}* | – | {cells} | – | – | – |")
+        lines += ["", *verdicts, ""]
+        lines += _transfer_table(cond, by_label)
+    return ([f"{record('decide_summary.json')} Per-run records: `bench/results/decide/*.json`; "
+             "the day-pretrained start's scores: `bench/results/pretrained_zero_shot.json`.", ""]
+            + "\n".join(lines + _pooled(rows)).rstrip("\n").split("\n"))
+
+
+def rerun() -> list[str]:
+    rows = []
+    for path in sorted((RESULTS / "decide-rerun").glob("*.json")):
+        r = json.loads(path.read_text(encoding="utf-8"))
+        rows.append([r["label"], r["condition"], r["seed"], f"{r['test']['abs_rel']:.3f}",
+                     (r.get("code") or {}).get("commit", "?")[:7]])
+    return (["Records: `bench/results/decide-rerun/*.json` (not in the tables above, which already hold a "
+             "record of each row and seed).", ""]
+            + table(["row", "trained on", "seed", "test abs_rel (own condition)", "code"], rows))
+
+
+def mu_decision() -> list[str]:
+    d = load("mu_decision.json")
+    rows = []
+    for cond, v in d["conditions"].items():
+        dep = v["depth_test_abs_rel"]
+        same = " (identical)" if v["same_depth"] else ""
+        rows.append([cond, f"{dep['learnable']:.4f} / {dep['fixed']:.4f}{same}",
+                     f"{v['d_r_val_abs_rel']['learnable']:.3f} / {v['d_r_val_abs_rel']['fixed']:.3f}",
+                     f"{v['d_r_test_abs_rel']['learnable']:.3f} / {v['d_r_test_abs_rel']['fixed']:.3f}",
+                     v["val_prefers"]])
+    return ([f"Seed {d['seed']}. {record('mu_decision.json')}", ""]
+            + table(["trained on", "depth test abs_rel (learnable / fixed μ)", "d_R val abs_rel",
+                     "d_R test abs_rel", "val prefers"], rows))
+
+
+def ablation() -> list[str]:
+    d = load("ablation.json")
+    b = d["budget"]
+    groups: dict = defaultdict(list)
+    for r in d["results"]:
+        groups[(r["table"], r["condition"], r["label"])].append(r)
+    rows = []
+    for (tab, cond, label), rs in groups.items():
+        scored = [r["study"]["score"] for r in rs if r["study"].get("n_scored", 1)]
+        rows.append([tab, cond, label, len(rs), mean_sd([r["val"]["abs_rel"] for r in rs]),
+                     mean_sd([r["test"]["abs_rel"] for r in rs]), mean_sd(scored, 2) if scored else "–"])
+    for cond, c in d["constant"].items():
+        rows.append(["–", cond, "*constant depth*", "–", "–", f"{c['abs_rel']:.3f}", "–"])
+    return ([f"{b['steps']} steps at {b['width']}×{b['height']}, batch {b['batch_size']}, tiny preset from random "
+             f"weights, at the defaults of that time (per-pixel μ, λ; the wide f(R) head). Mean ± sample std "
+             f"(ddof = 1) over seeds. Cov: mean Pearson ρ of AbsRel against β (lower is better). "
+             f"{record('ablation.json')}", ""]
+            + table(["table", "condition", "row", "seeds", "val abs_rel", "test abs_rel", "Cov"], rows))
+
+
+TABLES = {f.__name__: f for f in (machine, candidates, accuracy_latency, runtimes, train_step, presets, synthetic,
+                                  study_cost, video_memory, demo_load, render_cache, main_job, targets, ceiling,
+                                  pretrain, experiment, rerun, mu_decision, ablation)}
+PLACEHOLDER = re.compile(r"^\{\{(\w+)\}\}$")
+
+
+def render(template: str) -> str:
+    out = []
+    for line in template.splitlines():
+        m = PLACEHOLDER.match(line.strip())
+        if m:
+            if m.group(1) not in TABLES:
+                raise SystemExit(f"{TEMPLATE}: unknown table {{{{{m.group(1)}}}}}")
+            out += TABLES[m.group(1)]()
+        else:
+            out.append(line)
+    return "\n".join(out).rstrip("\n") + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=OUTPUT)
+    ap.add_argument("--check", action="store_true", help="compare with --out instead of writing it")
+    args = ap.parse_args()
+    text = render(TEMPLATE.read_text(encoding="utf-8"))
+    if args.check:
+        if not args.out.is_file() or args.out.read_text(encoding="utf-8") != text:
+            print(f"{args.out} is not what `python bench/make_benchmarks.py` writes", file=sys.stderr)
+            sys.exit(1)
+        return
+    args.out.write_text(text, encoding="utf-8")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

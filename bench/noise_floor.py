@@ -1,0 +1,168 @@
+"""The noise floor of a comparison between ablation rows, and the seeds a row needs to resolve an
+effect: paired differences (row − reference on the same seed) of test abs_rel, their sample sd
+(ddof = 1), and a power table.
+
+    python bench/noise_floor.py            # -> bench/results/noise_floor.json + markdown tables
+
+Two sets of records:
+- before: bench/results/decide/ (constant LR, the last step's weights, draws shared only by
+  seed; the local f(R) default of the time, so PhysDepth (detached) had the +PPM row's depth
+  network). Most of these records predate the `code` field; the table says how many lack it.
+- after: bench/results/recipe/ (the recipe table: common random numbers, an EMA of the weights,
+  constant LR and cosine with warm-up), each record naming its code.
+
+The null pair (+PPM against PhysDepth with the local f(R), detached) is exact under common
+random numbers: the two train to bit-identical depth networks (tests/test_null_pair.py), so its
+paired sd is 0 by construction and needs no runs; before, its one pair per condition (seed 0)
+is the only measure of what unrelated draws cost.
+
+Power: pairs for a paired two-sided t-test at α = 0.05 with 80 % power, n = (z₀.₉₇₅ + z₀.₈)² σ²/δ²
++ z₀.₉₇₅²/2 rounded up (Guenther's correction of the normal formula, within one pair of the
+exact noncentral-t answer for n ≥ 3), and the pairs for a 95 % interval of ±h: the smallest n
+with t₀.₉₇₅(n − 1)·σ/√n ≤ h.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+RESULTS = ROOT / "results"
+sys.path.insert(0, str(ROOT))
+
+from common import write_results  # noqa: E402
+
+Z975, Z80 = statistics.NormalDist().inv_cdf(0.975), statistics.NormalDist().inv_cdf(0.80)
+EFFECTS = (0.03, 0.05)
+HALF_WIDTH = 0.03
+GOAL_SD = 0.02
+
+
+def t_two_sided_coverage(t: float, df: int) -> float:
+    """P(|T| ≤ t) for Student's t with integer ``df`` ≥ 1 (the closed forms of Abramowitz &
+    Stegun 26.7.3–4 in θ = atan(t/√df))."""
+    theta = math.atan(t / math.sqrt(df))
+    c2, s = math.cos(theta) ** 2, math.sin(theta)
+    if df % 2:           # odd: (2/π)(θ + sinθ·cosθ·(1 + 2/3 cos² + 2·4/(3·5) cos⁴ + …))
+        total, term = 0.0, math.cos(theta)
+        for k in range(1, df - 1, 2):
+            total += term
+            term *= c2 * (k + 1) / (k + 2)
+        return 2 / math.pi * (theta + s * total) if df > 1 else 2 * theta / math.pi
+    total, term = 0.0, 1.0   # even: sinθ·(1 + 1/2 cos² + 1·3/(2·4) cos⁴ + …)
+    for k in range(1, df, 2):
+        total += term
+        term *= c2 * k / (k + 1)
+    return s * total
+
+
+def t_quantile_975(df: int) -> float:
+    """t₀.₉₇₅ with ``df`` degrees of freedom (the 95 % two-sided quantile), by bisection."""
+    lo, hi = 0.0, 1000.0
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if t_two_sided_coverage(mid, df) < 0.95 else (lo, mid)
+    return (lo + hi) / 2
+
+
+def pairs_for_power(sd: float, effect: float) -> int:
+    """Pairs a paired t-test needs to detect ``effect`` (two-sided α = 0.05, power 0.8)."""
+    return max(2, math.ceil(((Z975 + Z80) * sd / effect) ** 2 + Z975 ** 2 / 2))
+
+
+def pairs_for_interval(sd: float, half_width: float = HALF_WIDTH) -> int:
+    """The smallest n ≥ 2 whose 95 % t-interval of a paired mean is at most ±``half_width``."""
+    n = 2
+    while t_quantile_975(n - 1) * sd / math.sqrt(n) > half_width and n < 10_000:
+        n += 1
+    return n
+
+
+def _records(folder: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))] if folder.is_dir() else []
+
+
+def paired(records: list[dict], condition: str, row: str, reference: str, scratch: bool = False,
+           table: str | None = None) -> list[dict]:
+    """(seed, row − reference) of test abs_rel on the row's own condition, matched by seed."""
+    def pick(label: str) -> dict[int, dict]:
+        return {r["seed"]: r for r in records if r["condition"] == condition and r["label"] == label
+                and r.get("scratch", False) == scratch and (table is None or r.get("table") == table)}
+    rows, refs = pick(row), pick(reference)
+    return [{"seed": s, "diff": rows[s]["test"]["abs_rel"] - refs[s]["test"]["abs_rel"],
+             "code": [rows[s].get("code"), refs[s].get("code")]} for s in sorted(rows.keys() & refs.keys())]
+
+
+def summarise(name: str, pairs: list[dict]) -> dict:
+    diffs = [p["diff"] for p in pairs]
+    sd = statistics.stdev(diffs) if len(diffs) > 1 else None
+    out = {"comparison": name, "n": len(diffs), "diffs": diffs,
+           "mean": statistics.fmean(diffs) if diffs else None, "sd": sd,
+           "records_without_code": sum(not all(p["code"]) for p in pairs)}
+    if sd is not None:
+        out["pairs_for_power"] = {str(e): pairs_for_power(sd, e) for e in EFFECTS}
+        out["pairs_for_interval"] = pairs_for_interval(sd)
+    return out
+
+
+COMPARISONS = {   # (label of the set, records folder, condition, row, reference, scratch, table)
+    "before": [
+        ("night: PhysDepth (detached) − base", "decide", "night", "PhysDepth (detached)", "base", False, None),
+        ("fog: PhysDepth (detached) − base", "decide", "fog", "PhysDepth (detached)", "base", False, None),
+        ("night, scratch: PhysDepth (detached) − base", "decide", "night",
+         "PhysDepth (detached) (scratch)", "base (scratch)", True, None),
+        ("night null pair: PhysDepth (detached) − +PPM", "decide", "night", "PhysDepth (detached)", "+PPM", False, None),
+        ("fog null pair: PhysDepth (detached) − +PPM", "decide", "fog", "PhysDepth (detached)", "+PPM", False, None),
+    ],
+    "after": [
+        (f"{cond}: PhysDepth − base, {schedule} + EMA", "recipe", cond, f"PhysDepth {schedule}",
+         f"base {schedule}", False, "recipe")
+        for cond in ("night", "fog") for schedule in ("constant", "cosine")
+    ],
+}
+
+
+def build() -> dict:
+    sets = {}
+    for which, comparisons in COMPARISONS.items():
+        sets[which] = []
+        for name, folder, cond, row, ref, scratch, table in comparisons:
+            records = _records(RESULTS / folder)
+            sets[which].append(summarise(name, paired(records, cond, row, ref, scratch, table)))
+    return {"effects": list(EFFECTS), "half_width": HALF_WIDTH, "goal_sd": GOAL_SD, "sets": sets,
+            "null_pair_after": "0 exactly: bit-identical depth networks (tests/test_null_pair.py)"}
+
+
+def markdown(result: dict) -> str:
+    head = ("| comparison | pairs | mean | paired sd | pairs for 0.03 | pairs for 0.05 | pairs for ±0.03 | "
+            "records without code |\n|---|---|---|---|---|---|---|---|")
+    lines = []
+    for which, rows in result["sets"].items():
+        lines += [f"**{which}**", "", head]
+        for r in rows:
+            if not r["n"]:
+                lines.append(f"| {r['comparison']} | 0 | – | – | – | – | – | – |")
+                continue
+            sd = "–" if r["sd"] is None else f"{r['sd']:.3f}"
+            pw = r.get("pairs_for_power", {})
+            lines.append(f"| {r['comparison']} | {r['n']} | {r['mean']:+.3f} | {sd} | "
+                         f"{pw.get('0.03', '–')} | {pw.get('0.05', '–')} | {r.get('pairs_for_interval', '–')} | "
+                         f"{r['records_without_code']} |")
+        lines.append("")
+    lines.append(f"After, the null pair is {result['null_pair_after']}. Goal: paired sd ≤ {GOAL_SD}.")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()
+    result = build()
+    write_results("noise_floor", result)
+    print(markdown(result))
+
+
+if __name__ == "__main__":
+    main()
