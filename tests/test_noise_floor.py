@@ -1,0 +1,71 @@
+"""The statistics of bench/noise_floor.py: the Student-t quantile, the power formula and the
+interval sizing that the seed counts of an experiment are read from, against published values
+and against a simulation."""
+from __future__ import annotations
+
+import importlib.util
+import math
+import random
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "bench" / "noise_floor.py"
+spec = importlib.util.spec_from_file_location("noise_floor", BENCH)
+nf = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(nf)
+
+# t(0.975) from the standard tables
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 9: 2.262, 10: 2.228, 12: 2.179,
+        20: 2.086, 30: 2.042, 60: 2.000}
+
+
+@pytest.mark.parametrize("df", sorted(T975))
+def test_t_quantile_matches_the_tables(df: int) -> None:
+    assert nf.t_quantile_975(df) == pytest.approx(T975[df], abs=6e-4)
+
+
+def test_t_coverage_is_a_distribution_function() -> None:
+    for df in (1, 2, 7, 8):
+        values = [nf.t_two_sided_coverage(t, df) for t in (0.0, 0.5, 1.0, 2.0, 5.0, 500.0)]
+        assert values[0] == pytest.approx(0.0) and values[-1] > 0.99
+        assert values == sorted(values)
+    assert nf.t_two_sided_coverage(1.0, 1) == pytest.approx(0.5)     # Cauchy: P(|T| <= 1) = 1/2
+
+
+def test_pairs_for_power_gives_the_asked_power_in_a_simulation() -> None:
+    sd, effect = 0.057, 0.05
+    n = nf.pairs_for_power(sd, effect)
+    assert n == 13                    # the count the training issue quotes for sd 0.057, effect 0.05
+    rng = random.Random(0)
+    t = nf.t_quantile_975(n - 1)
+
+    def rejects(k: int) -> bool:
+        d = [rng.gauss(effect, sd) for _ in range(k)]
+        m = sum(d) / k
+        s = math.sqrt(sum((x - m) ** 2 for x in d) / (k - 1))
+        return abs(m) / (s / math.sqrt(k)) > nf.t_quantile_975(k - 1)
+    power = sum(rejects(n) for _ in range(4000)) / 4000
+    power_less = sum(rejects(n - 2) for _ in range(4000)) / 4000
+    assert 0.78 <= power <= 0.88 and power_less < 0.8
+    assert t > 2.0
+
+
+def test_pairs_for_interval_is_the_smallest_n() -> None:
+    sd, h = 0.05, 0.03
+    n = nf.pairs_for_interval(sd, h)
+    assert nf.t_quantile_975(n - 1) * sd / math.sqrt(n) <= h
+    assert nf.t_quantile_975(n - 2) * sd / math.sqrt(n - 1) > h
+
+
+def test_paired_matches_rows_by_seed_condition_and_start() -> None:
+    def rec(label, seed, value, cond="night", scratch=False):
+        return {"label": label, "seed": seed, "condition": cond, "scratch": scratch,
+                "test": {"abs_rel": value}, "code": {"commit": "x"}}
+    records = [rec("base", 0, 0.5), rec("base", 1, 0.6), rec("row", 1, 0.55), rec("row", 0, 0.45),
+               rec("row", 2, 0.1), rec("base", 0, 9.0, cond="fog"), rec("base", 0, 9.0, scratch=True)]
+    pairs = nf.paired(records, "night", "row", "base")
+    assert [p["seed"] for p in pairs] == [0, 1]
+    assert [round(p["diff"], 6) for p in pairs] == [-0.05, -0.05]
+    summary = nf.summarise("x", pairs)
+    assert summary["sd"] == pytest.approx(0.0, abs=1e-12) and summary["records_without_code"] == 0
