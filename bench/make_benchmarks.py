@@ -509,18 +509,29 @@ def ablation() -> list[str]:
     groups: dict = defaultdict(list)
     for r in d["results"]:
         groups[(r["table"], r["condition"], r["label"])].append(r)
+    # the row each table's rows are paired with, seed by seed (test abs_rel, same condition)
+    references = {"main": "base", "blds": "base", "plugin": "ResNet-18 host alone"}
     rows = []
     for (tab, cond, label), rs in groups.items():
         scored = [r["study"]["score"] for r in rs if r["study"].get("n_scored", 1)]
+        ref_label = references.get(tab, "+PPM+RCA (PhysDepth)")
+        ref = {r["seed"]: r["test"]["abs_rel"] for r in groups.get(("plugin" if tab == "plugin" else "main", cond,
+                                                                     ref_label), [])}
+        deltas = ", ".join(f"{r['test']['abs_rel'] - ref[r['seed']]:+.3f}" for r in sorted(rs, key=lambda r: r["seed"])
+                           if r["seed"] in ref)
         rows.append([tab, cond, label, len(rs), mean_sd([r["val"]["abs_rel"] for r in rs]),
-                     mean_sd([r["test"]["abs_rel"] for r in rs]), mean_sd(scored, 2) if scored else "–"])
+                     mean_sd([r["test"]["abs_rel"] for r in rs]), mean_sd(scored, 2) if scored else "–",
+                     "reference" if label == ref_label else (f"{ref_label}: {deltas}" if deltas else "–")])
     for cond, c in d["constant"].items():
-        rows.append(["–", cond, "*constant depth*", "–", "–", f"{c['abs_rel']:.3f}", "–"])
+        rows.append(["–", cond, "*constant depth*", "–", "–", f"{c['abs_rel']:.3f}", "–", "–"])
     return ([f"{b['steps']} steps at {b['width']}×{b['height']}, batch {b['batch_size']}, tiny preset from random "
              f"weights, at the defaults of that time (per-pixel μ, λ; the wide f(R) head). Mean ± sample std "
-             f"(ddof = 1) over seeds. Cov: mean Pearson ρ of AbsRel against β (lower is better). "
+             f"(ddof = 1) over seeds. Cov: mean Pearson ρ of AbsRel against β (lower is better). The main, "
+             f"Model B and plug-in rows are paired with base (or the host alone), the other tables with "
+             f"PhysDepth (+PPM+RCA) of the main table, seed by seed. "
              f"{record('ablation.json')}", ""]
-            + table(["table", "condition", "row", "seeds", "val abs_rel", "test abs_rel", "Cov"], rows))
+            + table(["table", "condition", "row", "seeds", "val abs_rel", "test abs_rel", "Cov",
+                     "test Δ vs reference, per seed"], rows))
 
 
 TABLES = {f.__name__: f for f in (machine, candidates, accuracy_latency, runtimes, train_step, presets, synthetic,
