@@ -11,10 +11,13 @@ from physdepth.models import create_model
 def test_tiny_overfits_one_sample():
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    batch = torch.utils.data.default_collate([SyntheticDataset("day", "train", 1, 64, 128)[0]])
+    # 32x64 and the fused Adam: half the CPU of 64x128 with the default (for-loop) Adam, whose
+    # step over tiny's 17.8 M parameters cost as much as the backward pass. The loss ratio after
+    # 60 steps is the same (0.656 here against 0.669 at 64x128; the limit is 0.75).
+    batch = torch.utils.data.default_collate([SyntheticDataset("day", "train", 1, 32, 64)[0]])
     model = create_model("tiny")
     cfg = LossConfig()
-    opt = torch.optim.Adam(model.parameters(), lr=5e-4)
+    opt = torch.optim.Adam(model.parameters(), lr=5e-4, fused=True)
     history = []
     for _ in range(60):
         out = model(batch["image"])
