@@ -40,7 +40,7 @@ def against_reference(scores: dict[int, float], ref: dict[int, float]) -> dict[s
     the paired interval does not lie wholly above 0; "worse" when either fails (same-seed runs
     share their scenes, so a paired interval above 0 is a consistent loss even inside the
     spread); "better" when the paired interval lies wholly below 0."""
-    from physdepth.physics_report import mean_ci
+    from physdepth.experiments.physics_report import mean_ci
     seeds = sorted(set(scores) & set(ref))
     if len(seeds) < 2 or len(ref) < 2:
         return {"paired_seeds": seeds, "delta": None, "delta_ci95": None, "verdict": "too few seeds"}
@@ -88,7 +88,7 @@ def main() -> None:
              + (f" ± {r['delta_ci95']:.3f}" if r.get("delta_ci95") is not None else ""))
         v = r.get("verdict", "reference" if r["model"] == REFERENCE and r["abs_rel"] is not None else "–")
         print(f"| {r['model']} | {r['ms']:.0f} | {r['vs_host']:.2f} | {len(r['seeds'])} | {a} | {d} | {v} |")
-    from physdepth.io import write_json_atomic
+    from physdepth.files.atomic import write_json_atomic
     write_json_atomic(ROOT / "results" / "accuracy_latency.json",
                       {"latency_source": Path(args.latency).name, "rows": rows})
     import matplotlib

@@ -20,7 +20,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from common import interleaved, resnet18_host, set_threads, table, verdict, write_results
 
-from physdepth.ablate import SPEED_CANDIDATES
+from physdepth.experiments.ablation import SPEED_CANDIDATES
 from physdepth.models import create_model
 from physdepth.models.reparam import fold_reparameterizable
 

@@ -92,7 +92,8 @@ def part_presets(repeats: int) -> dict:
 
 
 def part_modes(repeats: int, compile_budget_s: float = 60.0) -> dict:
-    from physdepth.export import OnnxPredictor, export_onnx
+    from physdepth.export.onnx import export_onnx
+    from physdepth.runtime.onnxruntime import OnnxPredictor
     model = create_model("tiny").eval()
     x = torch.rand(1, 3, 192, 640)
 

@@ -77,8 +77,8 @@ def build_config(preset: str, overrides: list[str], height: int, width: int,
 def candidates(model: torch.nn.Module, cfg: Config, fp32: Path, int8: Path | None,
                threads: int) -> tuple[dict, dict[str, str]]:
     """{name: predictor} for every runtime that is available, and {name: why} for the others."""
-    from physdepth.export import OnnxPredictor
-    from physdepth.inference import Predictor
+    from physdepth.runtime.onnxruntime import OnnxPredictor
+    from physdepth.runtime.pytorch import Predictor
     preds = {"eager fp32": Predictor(model, cfg, name="eager"),
              "bf16 autocast": Predictor(model, cfg, name="bf16", precision="bf16"),
              "ORT fp32": OnnxPredictor(fp32, threads=threads)}
@@ -86,7 +86,7 @@ def candidates(model: torch.nn.Module, cfg: Config, fp32: Path, int8: Path | Non
     if int8 is not None:
         preds["ORT int8"] = OnnxPredictor(int8, threads=threads)
     try:
-        from physdepth.openvino_runtime import OpenVinoPredictor
+        from physdepth.runtime.openvino import OpenVinoPredictor
         preds["OpenVINO fp32"] = OpenVinoPredictor(fp32, threads=threads)
         if int8 is not None:
             preds["OpenVINO int8"] = OpenVinoPredictor(int8, threads=threads)
@@ -119,9 +119,9 @@ def main() -> None:
         args.height, args.width, args.rounds, args.static = 64, 96, 1, True
         args.parity_frames, args.calibration_frames = 2, 2
     threads = set_threads(args.threads)
-    from physdepth.build import build_model
-    from physdepth.export import DepthOnly, export_onnx
-    from physdepth.quantize import PARITY_CONDITIONS, DepthError, quantize_onnx, synthetic_frames
+    from physdepth.models.build import build_model
+    from physdepth.export.onnx import DepthOnly, export_onnx
+    from physdepth.export.quantize import PARITY_CONDITIONS, DepthError, quantize_onnx, synthetic_frames
 
     start = time.perf_counter()
     cfg, weights = build_config(args.preset, args.config_override, args.height, args.width,

@@ -17,9 +17,9 @@ import time
 import torch
 from torch import nn
 
-from physdepth.eval import Protocol, evaluate
-from physdepth.io import write_json_atomic
-from physdepth.study import attenuation_study
+from physdepth.evaluation import Protocol, evaluate
+from physdepth.files.atomic import write_json_atomic
+from physdepth.evaluation.study import attenuation_study
 
 
 class SmallConvNet(nn.Module):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from physdepth.data.synthetic import CONDITION_NAMES, SyntheticDataset
+from physdepth.data.synth.dataset import CONDITION_NAMES, SyntheticDataset
 
 
 def bench(condition: str, height: int, width: int, samples: int) -> dict:

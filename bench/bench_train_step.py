@@ -25,7 +25,7 @@ from common import interleaved, machine, set_threads, table, verdict, write_resu
 
 from physdepth.config import Config, apply_preset
 from physdepth.losses.objective import compute_losses
-from physdepth.build import build_model
+from physdepth.models.build import build_model
 
 H, W, BATCH = 96, 320, 4
 
@@ -39,7 +39,7 @@ def make_config(**model: object) -> Config:
 
 
 def dataset(num_samples: int = 64):
-    from physdepth.data.synthetic import SyntheticDataset
+    from physdepth.data.synth.dataset import SyntheticDataset
     return SyntheticDataset("night", "train", num_samples=num_samples, height=H, width=W)
 
 

@@ -39,7 +39,7 @@ def make_clip(path: Path, frames: int, h: int, w: int) -> Path:
 def save_model(path: Path) -> Path:
     import torch
 
-    from physdepth.checkpoint import save_weights
+    from physdepth.models.checkpoint import save_weights
     from physdepth.config import Config
     from physdepth.models.physdepth import PhysDepth, model_config
     torch.manual_seed(0)

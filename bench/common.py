@@ -92,7 +92,7 @@ def table(rows: Sequence[dict[str, Any]], columns: Sequence[str], title: str = "
 
 def write_results(name: str, payload: dict[str, Any]) -> Path:
     """bench/results/<name>.json (atomic), with the machine description added."""
-    from physdepth.io import write_json_atomic
+    from physdepth.files.atomic import write_json_atomic
     RESULTS.mkdir(parents=True, exist_ok=True)
     payload = {"bench": name, "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"),
                **payload}

@@ -13,9 +13,9 @@ import argparse
 import json
 from pathlib import Path
 
-from physdepth.ablate import TRANSFER_CONDITIONS, Budget, constant_reference, dcp_reference, prepare_data
-from physdepth.io import write_json_atomic
-from physdepth.physics_report import format_physics_report, load_records, plot_curves
+from physdepth.experiments.ablation import TRANSFER_CONDITIONS, Budget, constant_reference, dcp_reference, prepare_data
+from physdepth.files.atomic import write_json_atomic
+from physdepth.experiments.physics_report import format_physics_report, load_records, plot_curves
 
 ROOT = Path(__file__).resolve().parent
 # The generated tables sit in BENCHMARKS.md between these two lines (the first is the report's own).

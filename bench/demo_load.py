@@ -36,7 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import table, write_results  # noqa: E402
 from physdepth.demo.core import tree_bytes  # noqa: E402
-from physdepth.reproducibility import git_state  # noqa: E402
+from physdepth.training.reproducibility import git_state  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

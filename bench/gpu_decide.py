@@ -28,8 +28,8 @@ import torch
 
 from common import RESULTS, machine, write_results
 
-from physdepth.ablate import Budget, RunsFailed, format_report, run_ablation, select
-from physdepth.io import write_json_atomic
+from physdepth.experiments.ablation import Budget, RunsFailed, format_report, run_ablation, select
+from physdepth.files.atomic import write_json_atomic
 
 DEFAULT_ROWS = ("night:physics:base,night:physics:PhysDepth (detached),"
                 "fog:physics:base,fog:physics:PhysDepth (detached)")

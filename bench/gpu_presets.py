@@ -21,7 +21,7 @@ from common import machine, table, timed, write_results
 
 from physdepth.config import Config, apply_preset
 from physdepth.losses.objective import compute_losses
-from physdepth.build import build_model
+from physdepth.models.build import build_model
 
 PRESETS = ("tiny", "vitb32", "vitb16", "convnext-t", "midas")
 

@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     payload = {"command": "physdepth train --seed N" + (" " + " ".join(QUICK) if args.quick else ""),
                "runs": str(args.out), "quick": args.quick, **summary}
     if args.quick:  # a check of the script, not a result: kept out of bench/results
-        from physdepth.io import write_json_atomic
+        from physdepth.files.atomic import write_json_atomic
         path = write_json_atomic(args.out / "main_job_seeds_quick.json", {"bench": "main_job_seeds", **payload})
     else:
         path = write_results("main_job_seeds", payload)

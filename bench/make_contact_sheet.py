@@ -13,7 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from physdepth.data.synthetic import render_sequence  # noqa: E402
+from physdepth.data.synth.dataset import render_sequence  # noqa: E402
 
 ROWS = ("day", "night", "fog", "rain", "night-fog", "night-rain")
 

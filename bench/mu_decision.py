@@ -17,7 +17,7 @@ import argparse
 import json
 from pathlib import Path
 
-from physdepth.io import write_json_atomic
+from physdepth.files.atomic import write_json_atomic
 
 ROOT = Path(__file__).resolve().parent / "results"
 

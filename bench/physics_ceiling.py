@@ -4,7 +4,7 @@ For each condition's test split (the ablation's data, 208×64), fit the best *gl
 to the ground truth — the most that RCA with one μ and one λ could give, f(R) = R:
 
 * Beer–Lambert (``exp``): d = a + b·(−ln R), b = 1/μ > 0;
-* Koschmieder: d = a + b·(−ln(A − R)) with A the per-image dark-channel airlight (physdepth.physics).
+* Koschmieder: d = a + b·(−ln(A − R)) with A the per-image dark-channel airlight (physdepth.physics.dark_channel).
 
 Least squares on log depth (so the fit targets relative error), then abs_rel with median scaling
 per image, against a constant map's. μ > 0 means the slope must be positive: where the best slope
@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physdepth.ablate import TRANSFER_CONDITIONS, Budget, prepare_data
-from physdepth.data.folder import FolderDataset
-from physdepth.physics import estimate_airlight
+from physdepth.experiments.ablation import TRANSFER_CONDITIONS, Budget, prepare_data
+from physdepth.data.readers.folder import FolderDataset
+from physdepth.physics.dark_channel import estimate_airlight
 
 ROOT = Path(__file__).resolve().parent
 

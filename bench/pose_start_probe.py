@@ -23,7 +23,7 @@ from common import RESULTS, set_threads  # noqa: F401  (also puts the checkout o
 from physdepth.config import Config, apply_overrides, apply_preset
 from physdepth.data.registry import build_dataset
 from physdepth.losses.objective import compute_losses
-from physdepth.build import build_model
+from physdepth.models.build import build_model
 
 
 def val_scores(model: torch.nn.Module, batch: dict) -> dict[str, float]:

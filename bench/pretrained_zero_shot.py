@@ -12,11 +12,11 @@ from pathlib import Path
 
 import torch
 
-from physdepth.ablate import TRANSFER_CONDITIONS, Budget, _score, prepare_data
-from physdepth.build import build_model
+from physdepth.experiments.ablation import TRANSFER_CONDITIONS, Budget, _score, prepare_data
+from physdepth.models.build import build_model
 from physdepth.config import Config, apply_overrides
-from physdepth.inference import Predictor
-from physdepth.pretrain import pretrained_overrides
+from physdepth.runtime.pytorch import Predictor
+from physdepth.training.pretrain import pretrained_overrides
 
 ROOT = Path(__file__).resolve().parent
 

@@ -12,7 +12,7 @@ after (a busy machine inflates wall times; the ratio is what matters). Writes
 bench/results/render_cache.json.
 
 ``--main-job N`` also times N training steps of the main job (the default config, through
-physdepth.train.fit) twice on one fresh cache folder: cold (every sample rendered and written)
+physdepth.training.module.fit) twice on one fresh cache folder: cold (every sample rendered and written)
 then warm (every sample read back), from the first step's start to the last step's end (the
 final validation excluded). Only meaningful on a quiet machine: the load average is recorded.
 """
@@ -30,9 +30,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from bench.common import RESULTS, machine  # noqa: E402
-from physdepth.data.render_cache import usage, world_version  # noqa: E402
-from physdepth.reproducibility import git_state  # noqa: E402
-from physdepth.data.synthetic import SyntheticDataset  # noqa: E402
+from physdepth.data.synth.cache import usage, world_version  # noqa: E402
+from physdepth.training.reproducibility import git_state  # noqa: E402
+from physdepth.data.synth.dataset import SyntheticDataset  # noqa: E402
 
 
 def _time(fn) -> tuple[float, float]:
@@ -45,7 +45,7 @@ def time_main_job(steps: int, cache_dir: str, run_dir: Path) -> dict:
     """Wall seconds of ``steps`` training steps of the default config with ``data.cache_dir``."""
     import lightning as L
 
-    import physdepth.train as T
+    import physdepth.training.module as T
     from physdepth.config import Config, apply_overrides
 
     stamps: list[float] = []

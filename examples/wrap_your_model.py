@@ -23,12 +23,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from physdepth.config import LossConfig
-from physdepth.data.synthetic import SyntheticDataset
+from physdepth.data.synth.dataset import SyntheticDataset
 from physdepth.losses.objective import compute_losses
 from physdepth.models.hosts import widen_input
 from physdepth.models.pose import PoseNet
 from physdepth.models.ppm import PhysicalPriorModule
-from physdepth.plugin import FusionPlugin, RefinePlugin
+from physdepth.models.plugin import FusionPlugin, RefinePlugin
 
 MIN_DEPTH, MAX_DEPTH = 0.1, 80.0
 

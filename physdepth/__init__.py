@@ -15,7 +15,7 @@ from typing import Any
 # Never reach a model hub at run time: a missing local weight file must fail at once.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-__version__ = "0.1.0"
+from physdepth.constants import VERSION as __version__  # noqa: E402
 
 # Public names → the module that defines them (imported on first use, so `import physdepth`
 # and the CLI start fast and the rooms can import each other without cycles).
@@ -23,19 +23,22 @@ _EXPORTS = {
     "Config": "config", "load_config": "config",
     "PhysDepth": "models.physdepth", "create_model": "models.physdepth",
     "DepthOutput": "models.output", "PhysicalPriorModule": "models.ppm", "PoseNet": "models.pose",
-    "FusionPlugin": "plugin", "RefinePlugin": "plugin", "build_plugged": "plugin",
+    "FusionPlugin": "models.plugin", "RefinePlugin": "models.plugin", "build_plugged": "models.plugin",
     "Monodepth2ResNet18": "models.hosts",
     "compute_losses": "losses.objective", "photometric_loss": "losses.photometric",
-    "rca_loss": "losses.rca", "rca_depth": "losses.rca", "attenuation_forward": "losses.rca",
+    "rca_loss": "losses.rca", "rca_depth": "physics.attenuation",
+    "attenuation_forward": "physics.attenuation",
     "velocity_loss": "losses.velocity", "smoothness_loss": "losses.smoothness",
-    "attenuate": "study", "attenuation_study": "study", "plot_study": "study",
-    "depth_metrics": "eval.metrics", "evaluate": "eval.evaluate", "Protocol": "eval.evaluate",
-    "load": "inference", "Predictor": "inference",
-    "load_model": "checkpoint", "save_weights": "checkpoint",
-    "export_onnx": "export", "OnnxPredictor": "export", "quantize_onnx": "quantize",
-    "OpenVinoPredictor": "openvino_runtime",
-    "SyntheticDataset": "data.synthetic", "write_synthetic": "data.synthetic",
-    "FolderDataset": "data.folder", "build_dataset": "data.registry",
+    "attenuate": "physics.attenuation", "attenuation_study": "evaluation.study",
+    "plot_study": "evaluation.study",
+    "depth_metrics": "evaluation.metrics", "evaluate": "evaluation.evaluate",
+    "Protocol": "evaluation.evaluate",
+    "load": "runtime.load", "Predictor": "runtime.pytorch",
+    "load_model": "models.checkpoint", "save_weights": "models.checkpoint",
+    "export_onnx": "export.onnx", "OnnxPredictor": "runtime.onnxruntime",
+    "quantize_onnx": "export.quantize", "OpenVinoPredictor": "runtime.openvino",
+    "SyntheticDataset": "data.synth.dataset", "write_synthetic": "data.synth.dataset",
+    "FolderDataset": "data.readers.folder", "build_dataset": "data.registry",
     "UserError": "errors",
 }
 __all__ = sorted(_EXPORTS)

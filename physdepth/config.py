@@ -83,7 +83,7 @@ class ModelConfig:
     pose_translation_scale: float = 1.0        # translation output scale, metres (rotation: 0.01)
     pose_init_forward: float = 0.5             # untrained pose: this many metres straight ahead
     host: str = ""                             # "" = PhysDepth's own base; "resnet18" = Monodepth2-style host
-    plugin_mode: str = "fusion"                # with a host and use_ppm: fusion | refine (physdepth.plugin)
+    plugin_mode: str = "fusion"                # with a host and use_ppm: fusion | refine (physdepth.models.plugin)
     min_depth: float = 0.1                     # depth = 1/(alpha*sigmoid + beta)
     max_depth: float = 80.0
     init_depth: float | None = 10.0            # untrained depth (m); None: sigmoid(0) ~ 2*min_depth
@@ -131,7 +131,7 @@ class DataConfig:
     augment_max_beta: float = 0.05
     flip: bool = True                          # training: mirror half the samples left-right (K follows)
     # Synthetic data: rendered samples kept on disk and read back by later epochs and runs
-    # (physdepth/data/render_cache.py). None: $PHYSDEPTH_CACHE_DIR, else $XDG_CACHE_HOME or
+    # (physdepth/data/synth/cache.py). None: $PHYSDEPTH_CACHE_DIR, else $XDG_CACHE_HOME or
     # ~/.cache, /physdepth/render; "": no cache. `physdepth cache info | clear`.
     cache_dir: str | None = None
     cache_max_gb: float = 2.0                  # the cache's bound; least recently used files go first
@@ -164,7 +164,7 @@ class TrainConfig:
     eval_max_depth: float = 80.0
     predictions_to_write: int = 4
     # Convergence (issue "Training that converges"): the LR schedule, an EMA of the weights and
-    # which weights model.safetensors holds (physdepth.train.lr_factor, docs/interfaces.md).
+    # which weights model.safetensors holds (physdepth.training.module.lr_factor, docs/interfaces.md).
     # The defaults keep the behaviour of earlier runs (constant LR, no EMA, the last step's
     # weights) until an experiment picks new ones from val numbers.
     schedule: str = "constant"                 # constant | step | cosine, over train.max_steps

@@ -168,7 +168,7 @@ def one_thread():
 @pytest.fixture(scope="session", autouse=True)
 def _render_cache_in_tmp(tmp_path_factory):
     """Trainings cache rendered synthetic samples under ~/.cache/physdepth/render by default
-    (physdepth/data/render_cache.py): the tests' go to a temporary folder instead, subprocesses
+    (physdepth/data/synth/cache.py): the tests' go to a temporary folder instead, subprocesses
     included (they inherit the variable), so no test writes to ~/.cache."""
     mp = pytest.MonkeyPatch()
     mp.setenv("PHYSDEPTH_CACHE_DIR", str(tmp_path_factory.mktemp("render-cache")))

@@ -1,4 +1,4 @@
-"""Monodepth2's Eigen metrics written out in NumPy, independent of physdepth.eval, for tests
+"""Monodepth2's Eigen metrics written out in NumPy, independent of physdepth.evaluation, for tests
 that check the numbers the CLI reports."""
 import numpy as np
 

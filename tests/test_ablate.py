@@ -12,9 +12,9 @@ import pytest
 import torch
 import yaml
 
-import physdepth.ablate as ablate
+import physdepth.experiments.ablation as ablate
 
-from physdepth.ablate import (ROWS, Budget, format_report, paired_deltas, run_ablation, select,
+from physdepth.experiments.ablation import (ROWS, Budget, format_report, paired_deltas, run_ablation, select,
                               learning_curve, train_command, was_resumed)
 from physdepth.errors import UserError
 
@@ -144,9 +144,10 @@ def test_scores_match_an_independent_computation(ablated) -> None:
     import torch.nn.functional as F
 
     from numpy_reference import reference_metrics
-    from physdepth.data.folder import FolderDataset
-    from physdepth.inference import load
-    from physdepth.study import DEFAULT_AIRLIGHT, DEFAULT_BETAS
+    from physdepth.data.readers.folder import FolderDataset
+    from physdepth.runtime.load import load
+    from physdepth.evaluation.study import DEFAULT_BETAS
+    from physdepth.physics.attenuation import DEFAULT_AIRLIGHT
     out, budget, results, _ = ablated
     res = next(r for r in results if r["label"] == "base" and r["seed"] == 0)
     predictor = load(out / "runs" / "night-main-base-s0")
@@ -252,7 +253,7 @@ def test_a_failing_run_is_named_and_the_others_are_kept(tmp_path, monkeypatch, c
     the file holding its traceback, and the command exits 1."""
     import functools
 
-    import physdepth.ablate as ablate
+    import physdepth.experiments.ablation as ablate
     from physdepth.cli import main
 
     metrics = {"abs_rel": 0.3, "sq_rel": 1.0, "rmse": 5.0, "rmse_log": 0.4, "a1": 0.5, "a2": 0.8, "a3": 0.9}

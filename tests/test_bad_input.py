@@ -21,7 +21,7 @@ import torch
 from PIL import Image
 
 from physdepth.cli import main
-from physdepth.data.folder import write_calib, write_frame, write_split
+from physdepth.data.readers.folder import write_calib, write_frame, write_split
 from physdepth.data.sample import clean_depth
 
 from fixtures_datasets import RC_SCENE, RC_TEST, make_robotcar, rc_ts
@@ -379,7 +379,7 @@ def _other_preset(ctx: Ctx, p: Path) -> None:
     from safetensors import safe_open
     from safetensors.torch import save_file
 
-    from physdepth.checkpoint import CONFIG_KEY
+    from physdepth.models.checkpoint import CONFIG_KEY
     src = ctx.run / "model.safetensors"
     with safe_open(str(src), framework="pt") as f:
         meta = dict(f.metadata())
@@ -593,9 +593,9 @@ def test_clean_depth_refuses_wrong_rank():
 def test_model_b_fills_holes_at_the_study_cap_not_the_network_range(tmp_path, monkeypatch):
     """Model B (data.augment_attenuation) gives holes in the ground truth the depth the study gives
     them: the data's protocol cap (RobotCar 50 m), not model.max_depth (80 m)."""
-    import physdepth.study as study
+    import physdepth.evaluation.study as study
     from physdepth.config import Config, apply_overrides
-    from physdepth.train import PhysDepthModule
+    from physdepth.training.module import PhysDepthModule
 
     root = make_robotcar(tmp_path / "rc")
     cfg = apply_overrides(Config(), [f"data.spec=robotcar:{root}", "data.augment_attenuation=true",
@@ -616,7 +616,7 @@ def test_model_b_fills_holes_at_the_study_cap_not_the_network_range(tmp_path, mo
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory) -> Path:
     """Untrained tiny weights (no training): enough for predict's plumbing."""
-    from physdepth.checkpoint import save_weights
+    from physdepth.models.checkpoint import save_weights
     from physdepth.config import Config
     from physdepth.models.physdepth import PhysDepth, model_config
     torch.manual_seed(0)
@@ -907,9 +907,9 @@ def test_video_under_the_limit_with_the_fake_capture_is_written(tiny_run, tmp_pa
 
 @pytest.mark.parametrize("kind", ["dev-null", "fifo", "folder"])
 def test_atomic_writer_refuses_non_regular_targets(kind, tmp_path):
-    """physdepth.io's one atomic writer never replaces a device, FIFO or folder by a file."""
+    """physdepth.files.atomic's one atomic writer never replaces a device, FIFO or folder by a file."""
     from physdepth.errors import UserError
-    from physdepth.io import atomic_open, write_json_atomic
+    from physdepth.files.atomic import atomic_open, write_json_atomic
     if kind == "dev-null":
         target, word = _char_device(tmp_path / "null"), "character device"
     elif kind == "fifo":
@@ -944,7 +944,7 @@ def test_model_dcp_leaves_sys_path_alone(tmp_path, monkeypatch):
     (before: first), so a file there named like a library never runs."""
     import sys
 
-    from physdepth.commands.study import import_callable
+    from physdepth.cli.options import import_callable
     (tmp_path / "matplotlib.py").write_text("raise SystemExit('the working folder matplotlib ran')\n")
     monkeypatch.chdir(tmp_path)
     path = [p for p in sys.path if p not in ("", str(tmp_path))]
@@ -958,7 +958,7 @@ def test_user_module_finds_the_working_folder_after_installed_modules(tmp_path, 
     a file there named like a standard module (colorsys.py) does not shadow it."""
     import sys
 
-    from physdepth.commands.study import import_callable
+    from physdepth.cli.options import import_callable
     (tmp_path / "colorsys.py").write_text(f"open({str(tmp_path / 'MARKER')!r}, 'w').close()\n")
     (tmp_path / "mymod_hostile_test.py").write_text(
         "import colorsys\n\ndef fn(images):\n    return images[:, :1] * 0 + 5.0\n")
@@ -986,20 +986,20 @@ def test_eps_is_refused_without_running_ghostscript(tmp_path, monkeypatch):
     from PIL import EpsImagePlugin
 
     from physdepth.errors import DataError
-    from physdepth.video import read_image
+    from physdepth.files.images import read_photo
     calls = []
     monkeypatch.setattr(EpsImagePlugin, "Ghostscript", lambda *a, **k: calls.append(a))
     for name in ("pic.eps", "pic.jpg"):
         Image.fromarray(_texture(2)).save(tmp_path / name, format="EPS")
         with pytest.raises(DataError, match=f"{name}: cannot decode image \\(not a PNG, JPEG, BMP, TIFF or WebP"):
-            read_image(tmp_path / name)
+            read_photo(tmp_path / name)
     assert calls == []
 
 
 @pytest.mark.parametrize("fmt", ["PNG", "JPEG", "BMP", "TIFF", "WEBP"])
 def test_documented_formats_are_read(fmt, tmp_path):
-    from physdepth.video import read_image
+    from physdepth.files.images import read_photo
     path = tmp_path / f"img.{fmt.lower()}"
     Image.fromarray(_texture(2)).save(path, format=fmt)
-    rgb = read_image(path)
+    rgb = read_photo(path)
     assert rgb.shape == (H, W, 3) and rgb.dtype == np.uint8 and rgb.std() > 10

@@ -31,7 +31,7 @@ def test_train_writes_weights_metrics_and_predictions(run_dir):
 
     from numpy_reference import reference_metrics
     from physdepth.data.registry import build_dataset
-    from physdepth.inference import load
+    from physdepth.runtime.load import load
     proto, predictor = metrics["protocol"], load(run_dir)
     dataset = build_dataset("synth:night", "test", 64, 128, with_sources=False, num_samples=2)
     assert metrics["count"] == len(metrics["per_image"]) == 2
@@ -51,7 +51,7 @@ def test_train_writes_weights_metrics_and_predictions(run_dir):
 
 
 def test_flat_map_message_names_the_collapse():
-    from physdepth.train import flat_map_message
+    from physdepth.training.module import flat_map_message
     assert flat_map_message(0.4, 12.0, 0.1, 80.0) is None            # a structured map
     assert "80 m ceiling" in flat_map_message(0.4, 79.5, 0.1, 80.0)  # structured but saturated
     assert "0.1 m floor" in flat_map_message(0.3, 0.1, 0.1, 80.0)
@@ -64,7 +64,7 @@ def test_resume_continues_from_the_checkpoint(run_dir, monkeypatch):
     state, the data stream skipping what was seen, then runs on to the new step count."""
     import copy
 
-    import physdepth.train as train_mod
+    import physdepth.training.module as train_mod
     saved = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert saved["global_step"] == 4
     at_start = {}
@@ -101,8 +101,8 @@ def test_evaluate_prints_protocol_and_writes_json(run_dir, tmp_path, capsys):
 
     from numpy_reference import reference_metrics
     from physdepth.data.registry import build_dataset
-    from physdepth.eval.metrics import METRIC_NAMES
-    from physdepth.inference import load
+    from physdepth.evaluation.metrics import METRIC_NAMES
+    from physdepth.runtime.load import load
     out = tmp_path / "eval.json"
     assert main(["evaluate", "--checkpoint", str(run_dir), "--data", "synth:night", "--json", str(out),
                  "--max-depth", "50", "--max-images", "3", "--no-progress"]) == 0
@@ -159,7 +159,7 @@ def test_predict_images_folder_and_video(run_dir, tmp_path, capsys):
 
 def test_bare_command_prints_help_and_exits_0(tmp_path, monkeypatch, capsys):
     """`physdepth` alone prints the help (like git / pip), it does not start a training."""
-    import physdepth.train as train_mod
+    import physdepth.training.module as train_mod
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(train_mod, "fit", lambda *a, **k: pytest.fail("a bare `physdepth` started training"))
     assert main([]) == 0

@@ -22,7 +22,7 @@ import torch
 import physdepth.losses.photometric as photometric
 from physdepth.config import Config, apply_overrides
 from physdepth.models.physdepth import PhysDepth, model_config
-from physdepth.train import PhysDepthModule
+from physdepth.training.module import PhysDepthModule
 
 pytestmark = pytest.mark.usefixtures("one_thread")   # tests/conftest.py
 

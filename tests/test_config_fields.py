@@ -31,19 +31,19 @@ import torch
 from torch import nn
 
 import physdepth
-import physdepth.train as train_mod
-from physdepth.build import build_model
+import physdepth.training.module as train_mod
+from physdepth.models.build import build_model
 from physdepth.config import Config, LossConfig, apply_overrides, config_from_dict
-from physdepth.data.synthetic import SyntheticDataset, intrinsics
+from physdepth.data.synth.dataset import SyntheticDataset, intrinsics
 from physdepth.data.transforms import hflip_batch
-from physdepth.data.triplets import collate_samples
+from physdepth.data.readers.triplets import collate_samples
 from physdepth.losses.objective import compute_losses, loss_config_at
 from physdepth.losses.photometric import ssim
-from physdepth.losses.rca import G_DEFAULT, rca_depth
+from physdepth.physics.attenuation import G_DEFAULT, rca_depth
 from physdepth.models.encoders import HierarchicalEncoder, ViTEncoder
 from physdepth.models.physdepth import PhysDepth, model_config
 from physdepth.models.ppm import F_EPS, _softplus_inverse, _WideHead
-from physdepth.models.weights import depth_head_state, save_weights, timm_state_dict
+from physdepth.models.weights import depth_head_state, save_part_weights, timm_state_dict
 from global_state import restored_global_state
 
 pytestmark = pytest.mark.usefixtures("one_thread")   # tests/conftest.py
@@ -229,7 +229,7 @@ def test_encoder_picks_the_base_backbone(base, base_out, image):
 @covers("model.encoder_weights")
 def test_encoder_weights_load_the_base_backbone_from_a_local_file(tmp_path, base):
     donor = build(seed=1)
-    path = save_weights(timm_state_dict(donor.encoder.backbone, "test_resnet", 3),
+    path = save_part_weights(timm_state_dict(donor.encoder.backbone, "test_resnet", 3),
                         tmp_path / "encoder.safetensors")        # `physdepth pretrain`'s format
     loaded = build(encoder_weights=str(path))                    # seed 0, as `base`
     assert same_weights(loaded.encoder, donor.encoder)
@@ -240,7 +240,7 @@ def test_encoder_weights_load_the_base_backbone_from_a_local_file(tmp_path, base
 @covers("model.decoder_weights")
 def test_decoder_weights_load_neck_attention_and_decoder_from_a_local_file(tmp_path, base):
     donor = build(seed=1)
-    path = save_weights(depth_head_state(donor), tmp_path / "decoder.safetensors")
+    path = save_part_weights(depth_head_state(donor), tmp_path / "decoder.safetensors")
     loaded = build(decoder_weights=str(path))
     for part in ("neck", "attention", "decoder"):
         assert same_weights(getattr(loaded, part), getattr(donor, part)), part
@@ -330,7 +330,7 @@ def test_ppm_encoder_picks_the_ppm_backbone(base):
 @covers("model.ppm_weights")
 def test_ppm_weights_load_the_ppm_backbone_from_a_local_file(tmp_path, base):
     donor = build(seed=1)
-    path = save_weights(timm_state_dict(donor.ppm.backbone, "test_convnext", 1),
+    path = save_part_weights(timm_state_dict(donor.ppm.backbone, "test_convnext", 1),
                         tmp_path / "ppm.safetensors")
     loaded = build(ppm_weights=str(path))
     assert same_weights(loaded.ppm.backbone, donor.ppm.backbone)
@@ -515,7 +515,7 @@ def fusion():
 @covers("model.host")
 def test_host_plugs_the_ppm_into_a_monodepth2_resnet18(fusion, base, image):
     from physdepth.models.hosts import Monodepth2ResNet18
-    from physdepth.plugin import FusionPlugin
+    from physdepth.models.plugin import FusionPlugin
     assert isinstance(base, PhysDepth)
     assert isinstance(fusion, FusionPlugin) and isinstance(fusion.host, Monodepth2ResNet18)
     assert any(k.startswith("host.encoder.layer4.") for k in fusion.state_dict())
@@ -526,7 +526,7 @@ def test_host_plugs_the_ppm_into_a_monodepth2_resnet18(fusion, base, image):
 
 @covers("model.plugin_mode")
 def test_plugin_mode_refine_puts_a_residual_head_on_the_host_depth(fusion, image):
-    from physdepth.plugin import FusionPlugin, RefinePlugin
+    from physdepth.models.plugin import FusionPlugin, RefinePlugin
     refine = build(host="resnet18", plugin_mode="refine")
     assert isinstance(fusion, FusionPlugin) and isinstance(refine, RefinePlugin)
     assert "head.out.weight" in refine.state_dict() and "head.out.weight" not in fusion.state_dict()
@@ -833,7 +833,7 @@ def test_val_samples_sets_the_validation_set(tmp_path, base_lit):
 
 @pytest.fixture(scope="module")
 def weights_file(tmp_path_factory):
-    from physdepth.checkpoint import save_weights as save_run
+    from physdepth.models.checkpoint import save_weights as save_run
     cfg = small_config()
     path = tmp_path_factory.mktemp("run") / "model.safetensors"
     torch.manual_seed(0)
@@ -843,8 +843,8 @@ def weights_file(tmp_path_factory):
 
 @covers("data.test_samples", "train.predictions_to_write")
 def test_test_samples_and_predictions_to_write_shape_the_final_evaluation(tmp_path, capsys):
-    from physdepth.checkpoint import save_weights as save_run
-    from physdepth.commands.train import evaluate_run
+    from physdepth.models.checkpoint import save_weights as save_run
+    from physdepth.cli.commands.train import evaluate_run
     cfg = small_config("data.test_samples=2", "train.predictions_to_write=1")
     torch.manual_seed(0)
     save_run(build_model(cfg), cfg, tmp_path / "model.safetensors")
@@ -861,7 +861,7 @@ def _attenuated(batch: dict, max_beta: float, seed: int = 0) -> torch.Tensor:
     the module draws it (torch.rand(B) * max_beta from the step's own stream: train.seed,
     "attenuation", step 0, rank 0), holes at the protocol's 80 m."""
     from physdepth.rng import stream_generator
-    from physdepth.study import attenuate
+    from physdepth.physics.attenuation import attenuate
     betas = torch.rand(batch["image"].shape[0], generator=stream_generator(seed, "attenuation", 0, 0))
     betas = betas.mul(max_beta).tolist()
     return torch.stack([attenuate(img, d, b, max_depth=80.0)

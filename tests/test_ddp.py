@@ -22,7 +22,7 @@ from pathlib import Path
 import lightning as L
 import torch
 
-import physdepth.train as T
+import physdepth.training.module as T
 from physdepth.cli import main
 
 out = Path(sys.argv[1])

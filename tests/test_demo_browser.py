@@ -30,7 +30,7 @@ def _gradio():
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium not installed (pip install -e '.[demo]')")
 
 from physdepth.demo import core  # noqa: E402
-from physdepth.predictor_base import PredictorBase  # noqa: E402
+from physdepth.runtime.base import PredictorBase  # noqa: E402
 
 CHROMIUM = next((p for p in (shutil.which("chromium"), shutil.which("chromium-browser"),
                              shutil.which("google-chrome")) if p), None)

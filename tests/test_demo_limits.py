@@ -42,11 +42,11 @@ def _clip(path: Path, frames: int = 4, h: int = 48, w: int = 64) -> Path:
 
 # --------------------------------------------------------------------------- type and size
 def test_uploads_are_judged_by_name_and_content_before_any_decoder(tmp_path, monkeypatch):
-    import physdepth.video as video
+    import physdepth.files.video as video
 
     def no_decoder(*_a, **_k):
         raise AssertionError("a refused upload reached the image decoder")
-    monkeypatch.setattr(video, "read_image", no_decoder)
+    monkeypatch.setattr(video, "read_photo", no_decoder)
     cases = {
         "page.html": (b"<html><script>alert(1)</script></html>", "by its name"),
         "logo.svg": (b"<svg xmlns='http://www.w3.org/2000/svg'/>", "by its name"),
@@ -95,7 +95,7 @@ class _CountingModel:
 
 
 def test_every_video_frame_is_held_to_the_limit_not_only_the_first(tmp_path, monkeypatch):
-    import physdepth.video as video
+    import physdepth.files.video as video
     clip = _clip(tmp_path / "walk.avi", frames=6)
     real = video.iter_video
 

@@ -119,8 +119,8 @@ def _weights_at_init() -> dict[str, torch.Tensor]:
 
     import lightning as L
 
-    from physdepth.build import build_model
-    from physdepth.commands.train import add_arguments, config_from_args
+    from physdepth.models.build import build_model
+    from physdepth.cli.commands.train import add_arguments, config_from_args
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     cfg = config_from_args(parser.parse_args(ARGS))
@@ -192,7 +192,7 @@ def test_metrics_json_records_what_determines_the_run(runs):
 
     from numpy_reference import reference_metrics
     from physdepth.data.registry import build_dataset
-    from physdepth.inference import load
+    from physdepth.runtime.load import load
     proto = metrics["protocol"]
     predictor = load(clean)
     dataset = build_dataset("synth:night", "test", 32, 64, with_sources=False, num_samples=2,

@@ -13,15 +13,17 @@ import numpy as np
 import pytest
 import torch
 
-from physdepth.checkpoint import load_model, save_weights
+from physdepth.models.checkpoint import load_model, save_weights
 from physdepth.cli import main
 from physdepth.config import Config
 from physdepth.errors import UserError
-from physdepth.export import (META_CONFIG, META_SIZE, DepthOnly, OnnxPredictor, parity,
-                              synthetic_looking_image)
-from physdepth.inference import Predictor, load
+from physdepth.export.onnx import DepthOnly, parity, synthetic_looking_image
+from physdepth.runtime.onnxruntime import META_CONFIG, META_SIZE, OnnxPredictor
+from physdepth.runtime.pytorch import Predictor
+from physdepth.runtime.load import load
 from physdepth.models.physdepth import PhysDepth, model_config
-from physdepth.quantize import INT8_MAX_MEDIAN_REL, META_QUANT, DepthError, synthetic_frames
+from physdepth.export.quantize import INT8_MAX_MEDIAN_REL, DepthError, synthetic_frames
+from physdepth.runtime.onnxruntime import META_QUANT
 from physdepth.signals import alternate_stack, is_mapped
 
 H, W = 64, 96
@@ -42,7 +44,7 @@ def _briefly_trained(cfg: Config, steps: int = 30) -> PhysDepth:
     """A PhysDepth fitted for a few Adam steps to the ground-truth depth of four synthetic frames
     (log-depth L1). Untrained, the heads predict ~10 m everywhere, so any runtime would match
     it to a fraction of a per cent; trained, the depth spans metres to tens of metres."""
-    from physdepth.data.synthetic import render_sequence
+    from physdepth.data.synth.dataset import render_sequence
     torch.manual_seed(0)
     model = PhysDepth(cfg.model).train()
     clips = [render_sequence(c, 1, H, W, seed=3, split="train", index=i)
@@ -289,7 +291,7 @@ def test_runtime_option_values(exported, monkeypatch):
 
 def test_openvino_matches_pytorch(exported, quantized):
     pytest.importorskip("openvino")
-    from physdepth.openvino_runtime import OpenVinoPredictor
+    from physdepth.runtime.openvino import OpenVinoPredictor
     ckpt, out, cfg, _ = exported
     stack_before = alternate_stack()
     torch_pred = load(ckpt)

@@ -3,9 +3,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import physdepth.train as train_mod
+import physdepth.training.module as train_mod
 from physdepth.config import Config, apply_overrides
-from physdepth.data.synthetic import SyntheticDataset
+from physdepth.data.synth.dataset import SyntheticDataset
 from physdepth.data.transforms import hflip_batch
 from physdepth.geometry import pose_vec_to_matrix, warp
 

@@ -11,7 +11,7 @@ import dataclasses
 
 import torch
 
-from physdepth.build import build_model
+from physdepth.models.build import build_model
 from physdepth.config import Config, apply_overrides
 from physdepth.losses.objective import compute_losses
 from physdepth.models.ppm import F_EPS, _TrunkHead

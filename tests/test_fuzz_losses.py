@@ -13,9 +13,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from physdepth.config import LossConfig, ModelConfig
-from physdepth.losses import (compute_losses, photometric_loss, rca_depth, rca_loss, smoothness_loss, ssim,
+from physdepth.losses import (compute_losses, photometric_loss, rca_loss, smoothness_loss, ssim,
                               velocity_loss)
-from physdepth.losses.rca import FORMS
+from physdepth.physics.attenuation import rca_depth
+from physdepth.physics.attenuation import FORMS
 
 FUZZ = settings(max_examples=12, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow])

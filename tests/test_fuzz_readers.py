@@ -33,18 +33,19 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from physdepth import checkpoint as ckpt_mod
-from physdepth.checkpoint import CONFIG_KEY, read_safetensors_header
+from physdepth.models import checkpoint as ckpt_mod
+from physdepth.models.checkpoint import CONFIG_KEY
+from physdepth.files.safetensors import read_safetensors_header
 from physdepth.config import Config, ConfigError, apply_overrides, load_config
 from physdepth.data import registry
-from physdepth.data.folder import FolderDataset, read_calib, read_speed, read_split, write_calib, write_frame
-from physdepth.data.kitti import (KittiDataset, camera_intrinsics, npz_length, parse_timestamp, read_calib_file,
+from physdepth.data.readers.folder import FolderDataset, read_calib, read_speed, read_split, write_calib, write_frame
+from physdepth.data.readers.kitti import (KittiDataset, camera_intrinsics, npz_length, parse_timestamp, read_calib_file,
                                   read_oxts_speed)
-from physdepth.data.nuscenes import NuScenesDataset
-from physdepth.data.robotcar import RobotCarDataset, VisualOdometry
-from physdepth.data.triplets import check_K, load_npy
+from physdepth.data.readers.nuscenes import NuScenesDataset
+from physdepth.data.readers.robotcar import RobotCarDataset, VisualOdometry
+from physdepth.data.readers.triplets import check_K, load_npy
 from physdepth.errors import UserError
-from physdepth.safe_pickle import load_npz_array
+from physdepth.files.safe_pickle import load_npz_array
 
 from fixtures_datasets import (KITTI_DATE, KITTI_DRIVE, NS_NIGHT_TRAIN, NS_TEST, RC_SCENE, make_kitti, make_nuscenes,
                                make_robotcar, rc_ts)
@@ -588,7 +589,7 @@ def test_safetensors_header(content, tmp_path):
         assert sum(e["data_offsets"][1] - e["data_offsets"][0] for e in tensors.values()) <= 1 << 21
     # the whole load path: header, config in the metadata, validation; no model is ever built
     with pytest.MonkeyPatch.context() as mp:
-        import physdepth.build as build
+        import physdepth.models.build as build
         mp.setattr(build, "build_model", lambda cfg: (check_types(cfg), (_ for _ in ()).throw(_Built()))[1])
         mp.setattr(ckpt_mod, "_safetensors_tensors", lambda p: {})
         try:
@@ -723,7 +724,7 @@ META_TEXT = st.one_of(JSON_VALUE.map(json_text), st.text(max_size=12),
 @example(meta={"physdepth_config": "[" * 100_000, "physdepth_input_size": "[64, 64]"})   # RecursionError
 @example(meta={"physdepth_config": "{}", "physdepth_input_size": "[Infinity, 64]"})       # int(inf)
 def test_onnx_metadata(meta):
-    from physdepth.export import read_metadata
+    from physdepth.runtime.onnxruntime import read_metadata
     got = outcome(lambda: read_metadata(Path("m.onnx"), meta), "m.onnx")
     if got is not None:
         check_types(got.cfg)

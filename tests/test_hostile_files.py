@@ -21,16 +21,17 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from physdepth import checkpoint as ckpt_mod
-from physdepth.checkpoint import (CONFIG_KEY, MAX_CKPT_RATIO, check_resume_checkpoint, load_model,
-                                  read_safetensors_header, save_weights)
+from physdepth.models import checkpoint as ckpt_mod
+from physdepth.models.checkpoint import (CONFIG_KEY, MAX_CKPT_RATIO, check_resume_checkpoint,
+                                         load_model, save_weights)
+from physdepth.files.safetensors import read_safetensors_header
 from physdepth.cli import main
 from physdepth.config import (MAX_IMAGE_SIDE, MAX_YAML_NODES, Config, ConfigError, apply_overrides,
                               config_from_dict, load_config)
 from physdepth.errors import DataError, UserError
 from physdepth.models.weights import load_depth_head_weights
-from physdepth.safe_pickle import MAX_NPZ_RATIO, load_npz_array
-from physdepth.train import _weights_only, fit  # imports Lightning once, at collection
+from physdepth.files.safe_pickle import MAX_NPZ_RATIO, load_npz_array
+from physdepth.training.module import _weights_only, fit  # imports Lightning once, at collection
 
 pytestmark = pytest.mark.usefixtures("one_thread")   # tests/conftest.py
 
@@ -100,7 +101,7 @@ def test_config_nesting_that_json_parses_is_refused_by_the_typed_config(tmp_path
 # ----------------------------------------------------------------- row 2: sizes
 def test_huge_input_size_in_weights_config_is_refused_before_building(tmp_path, monkeypatch,
                                                                        no_tensor_loading):
-    import physdepth.build as build
+    import physdepth.models.build as build
     monkeypatch.setattr(build, "build_model", lambda cfg: pytest.fail("a model was built"))
     path = _st_with_config(tmp_path / "huge.safetensors",
                            json.dumps({"data": {"height": 100_000, "width": 100_000}}))
@@ -374,7 +375,7 @@ def test_cli_resume_refuses_crafted_last_ckpt_before_writing(tmp_path, capsys):
 
 @pytest.mark.parametrize("case", ["foreign", "no-optimizer", "other-model", "bad-config"])
 def test_fit_resume_refuses_bad_checkpoints_first(case, tmp_path):
-    from physdepth.build import build_model
+    from physdepth.models.build import build_model
     cfg = _small_cfg()
     state = {f"model.{k}": v for k, v in build_model(cfg).state_dict().items()}
     good = {"hyper_parameters": {CONFIG_KEY: cfg.to_dict()}, "state_dict": state,
@@ -430,7 +431,7 @@ def test_trainer_fit_is_asked_for_weights_only():
 
 # ----------------------------------------------------------------- row 7: moved part files
 def test_run_from_pretrain_weights_loads_after_its_part_files_moved(tmp_path):
-    from physdepth.build import build_model
+    from physdepth.models.build import build_model
     cfg = _small_cfg()
     model = build_model(cfg)
     cfg.model.encoder_weights = str(tmp_path / "moved" / "encoder.safetensors")
@@ -449,8 +450,8 @@ def test_dataset_readers_open_only_the_documented_formats(tmp_path, monkeypatch)
     sees it; depth ground truth is read as PNG or not at all."""
     from PIL import EpsImagePlugin, Image
 
-    from physdepth.data.folder import read_depth_png
-    from physdepth.data.sample import load_rgb
+    from physdepth.data.readers.folder import read_depth_png
+    from physdepth.files.images import load_rgb
     calls = []
     monkeypatch.setattr(EpsImagePlugin, "Ghostscript", lambda *a, **k: calls.append(a))
     rgb = np.full((16, 16, 3), 90, np.uint8)
@@ -474,7 +475,7 @@ def test_dataset_readers_open_only_the_documented_formats(tmp_path, monkeypatch)
                                   {"physdepth_config": "{}", "physdepth_input_size": "[Infinity, 64]"}],
                          ids=["deep-config", "infinite-size"])
 def test_onnx_metadata_that_json_cannot_take_is_one_line(meta, tmp_path):
-    from physdepth.export import read_metadata
+    from physdepth.runtime.onnxruntime import read_metadata
     with pytest.raises(UserError) as info:
         read_metadata(tmp_path / "m.onnx", meta)
     _one_line(info.value, "m.onnx", "unreadable PhysDepth metadata")
@@ -498,8 +499,8 @@ def test_data_spec_options_are_read_with_the_bounded_yaml_loader(tmp_path):
 def test_output_paths_behind_symlinks_leading_out_are_refused(tmp_path):
     """The atomic writer (and predict's move of its staged outputs) never writes through a
     symlink under the output folder that points outside it; links that stay inside are fine."""
-    from physdepth.commands.predict import _check_targets
-    from physdepth.io import atomic_path, check_no_symlink_escape, write_json_atomic
+    from physdepth.cli.commands.predict import _check_targets
+    from physdepth.files.atomic import atomic_path, check_no_symlink_escape, write_json_atomic
     out, outside = tmp_path / "out", tmp_path / "elsewhere"
     (out / "inner").mkdir(parents=True)
     outside.mkdir()

@@ -146,7 +146,7 @@ def test_offline_without_a_cache_refuses_on_one_line_naming_the_local_file(offli
 def test_without_the_opt_in_nothing_asks_the_hub(offline_cache, monkeypatch, tmp_path) -> None:
     """Random weights, and a saved model whose config says timm (its weights are in the file),
     never call the hub."""
-    from physdepth.checkpoint import load_model, save_weights
+    from physdepth.models.checkpoint import load_model, save_weights
     from physdepth.config import Config
     from physdepth.models.physdepth import PhysDepth
 

@@ -13,10 +13,10 @@ import physdepth.losses.objective as objective
 from physdepth.config import LossConfig
 from physdepth.errors import UserError
 from physdepth.geometry import pose_vec_to_matrix, warp
-from physdepth.losses import (attenuation_forward, compute_losses, photometric_loss, rca_depth,
-                              rca_loss, reprojection_error, select_channels, smoothness_loss, ssim,
-                              velocity_loss)
-from physdepth.losses.rca import LINEAR_AB, MU_REF, QUADRATIC_ABC
+from physdepth.losses import (compute_losses, photometric_loss, rca_loss, reprojection_error,
+                              select_channels, smoothness_loss, ssim, velocity_loss)
+from physdepth.physics.attenuation import attenuation_forward, rca_depth
+from physdepth.physics.attenuation import LINEAR_AB, MU_REF, QUADRATIC_ABC
 
 G = 1.3938
 
@@ -443,7 +443,8 @@ def test_photometric_term_clamps_disparity_to_the_depth_range():
 def test_rca_valid_leaves_out_radiance_on_its_clamps():
     """rca_valid: f(R) on the PPM's clamp (FR_EPS, black) or at 1 (saturated) teaches nothing, nor
     does d_R on its floor or ceiling; the RCA term is the mean over the rest only."""
-    from physdepth.losses.rca import DEPTH_FLOOR, FR_EPS, rca_valid
+    from physdepth.losses.rca import rca_valid
+    from physdepth.physics.attenuation import DEPTH_FLOOR, FR_EPS
     d_r = torch.tensor([[[[20.0, 20.0, 20.0, 20.0, DEPTH_FLOOR, 80.0]]]])
     f_r = torch.tensor([[[[0.5, FR_EPS, 1.0, 0.3, 0.5, 0.5]]]])
     expected = torch.tensor([[[[True, False, False, True, False, False]]]])

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from physdepth.errors import UserError
-from physdepth.eval import Protocol, depth_metrics, depth_metrics_many, evaluate, format_table
-from physdepth.eval.metrics import crop_mask
+from physdepth.evaluation import Protocol, depth_metrics, depth_metrics_many, evaluate, format_table
+from physdepth.evaluation.metrics import crop_mask
 
 # 2×3 example. GT: 0 = no ground truth, 100 > the 80 m cap: only 2, 4, 8, 5 count.
 GT = np.array([[2.0, 4.0, 0.0], [8.0, 100.0, 5.0]])
@@ -204,8 +204,8 @@ def test_protocol_validates():
 
 def test_evaluate_command_prints_table_and_writes_json(tmp_path, monkeypatch, capsys):
     import physdepth.data.registry as registry
-    import physdepth.inference as inference
-    from physdepth.commands import evaluate as cmd
+    import physdepth.runtime.load as inference
+    from physdepth.cli.commands import evaluate as cmd
 
     data = [_sample(torch.full((4, 6), 10.0), 12.0, f"s{i}", "night") for i in range(3)]
 
@@ -253,7 +253,7 @@ def test_evaluate_resizes_bilinearly_to_the_gt_size():
     """A 4×6 prediction scored on 8×12 ground truth is upsampled bilinearly (Monodepth2): GT equal
     to the hand-computed bilinear upsampling of a ramp scores 0; the nearest-neighbour upsampling
     of the same ramp would be off by a quarter step at every other column."""
-    from physdepth.eval.evaluate import resize_to
+    from physdepth.evaluation.evaluate import resize_to
     r, c = np.mgrid[0:4, 0:6]
     pred = 10.0 + 2.0 * c + 1.5 * r                                   # metres, 10 … 24.5
     gt = _bilinear_upsample_by_hand(pred, 8, 12)

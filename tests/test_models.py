@@ -412,7 +412,7 @@ def test_folding_a_reparameterisable_encoder_keeps_the_depth(tmp_path) -> None:
     with fewer parameters, `physdepth.load` of its saved weights runs the folded graph, and a
     ResNet is left untouched."""
     import physdepth
-    from physdepth.checkpoint import save_weights
+    from physdepth.models.checkpoint import save_weights
     from physdepth.config import Config
     from physdepth.models.reparam import fold_reparameterizable
     torch.manual_seed(0)
@@ -444,7 +444,7 @@ def test_a_layer_holding_a_module_named_fuse_is_not_folded(tmp_path) -> None:
     """The wide f(R) head keeps a sub-module called `fuse`; folding must not call it (it did:
     `physdepth.load` of the old-default rows failed), while the RepViT blocks beside it fold."""
     import physdepth
-    from physdepth.checkpoint import save_weights
+    from physdepth.models.checkpoint import save_weights
     from physdepth.config import Config
     from physdepth.models.reparam import fold_reparameterizable, has_reparameterizable
     torch.manual_seed(0)

@@ -6,7 +6,7 @@ NaN / Inf on chosen batches."""
 import pytest
 import torch
 
-import physdepth.train as train_mod
+import physdepth.training.module as train_mod
 from physdepth.cli import main
 from physdepth.config import Config, apply_overrides
 from physdepth.signals import keep_fatal_signal_handlers
@@ -61,7 +61,7 @@ def test_fit_skips_nonfinite_steps_without_touching_the_weights(tmp_path, monkey
     module = train_mod.PhysDepthModule(cfg.to_dict())
     trainer = train_mod.make_trainer(cfg, tmp_path, progress=False)
     trainer.callbacks.append(cb)
-    with keep_fatal_signal_handlers():   # as physdepth.train.fit does (tests/test_signals.py)
+    with keep_fatal_signal_handlers():   # as physdepth.training.module.fit does (tests/test_signals.py)
         trainer.fit(module)
     # A skipped batch still counts as a step (Lightning calls the optimizer, whose gradients
     # were cleared, so Adam moves nothing).

@@ -3,7 +3,7 @@ substantially: model, pose, warping and losses are wired so that gradients impro
 import torch
 
 from physdepth.config import LossConfig
-from physdepth.data.synthetic import SyntheticDataset
+from physdepth.data.synth.dataset import SyntheticDataset
 from physdepth.losses.objective import compute_losses
 from physdepth.models import create_model
 

@@ -10,13 +10,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from physdepth.build import build_model, rca_is_inert
+from physdepth.models.build import build_model, rca_is_inert
 from physdepth.config import Config, apply_overrides
 from physdepth.errors import UserError
 from physdepth.losses.objective import compute_losses
-from physdepth.losses.rca import DEPTH_FLOOR, attenuation_forward, rca_depth, rca_loss, rca_valid
+from physdepth.losses.rca import rca_loss, rca_valid
+from physdepth.physics.attenuation import DEPTH_FLOOR, attenuation_forward, rca_depth
 from physdepth.models.ppm import PhysicalPriorModule
-from physdepth.physics import DarkChannelPrior, dark_channel_depth, estimate_airlight
+from physdepth.physics.dark_channel import DarkChannelPrior, dark_channel_depth, estimate_airlight
 
 
 def _smooth_depth(h: int, w: int, seed: int = 0) -> torch.Tensor:
@@ -191,7 +192,7 @@ def test_ppm_without_rca_has_no_parameter_left_without_gradient() -> None:
 
 def test_inert_rca_configuration_is_warned(caplog) -> None:
     inert = apply_overrides(Config(), ["model.ppm_input=r", "model.mu_mode=fixed", "model.lambda_mode=fixed"])
-    with caplog.at_level(logging.WARNING, logger="physdepth.build"):
+    with caplog.at_level(logging.WARNING, logger="physdepth.models.build"):
         model = build_model(inert)
     assert rca_is_inert(inert, model)
     assert "no trainable parameter" in caplog.text
@@ -199,7 +200,7 @@ def test_inert_rca_configuration_is_warned(caplog) -> None:
     caplog.clear()
     attached = apply_overrides(Config(), ["model.ppm_input=r", "model.mu_mode=fixed",
                                           "model.lambda_mode=fixed", "loss.rca_detach_target=false"])
-    with caplog.at_level(logging.WARNING, logger="physdepth.build"):
+    with caplog.at_level(logging.WARNING, logger="physdepth.models.build"):
         assert not rca_is_inert(attached, build_model(attached))
     assert "no trainable parameter" not in caplog.text
 
@@ -253,7 +254,7 @@ def test_koschmieder_inversion_recovers_the_depth_of_a_synthetic_fog_frame() -> 
 def test_koschmieder_model_output_carries_the_airlight_of_f_r_and_the_night_airlight() -> None:
     """A is read in the space of f(R) (where the image's dark channel is brightest), so it follows
     f(R)'s tone; on a night frame it is the paper's fixed 0.1, not the lamps."""
-    from physdepth.physics import NIGHT_AIRLIGHT, NIGHT_MEAN, rca_airlight
+    from physdepth.physics.dark_channel import NIGHT_AIRLIGHT, NIGHT_MEAN, rca_airlight
     cfg = apply_overrides(Config(), ["loss.rca_form=koschmieder"])
     model = build_model(cfg)
     day = torch.rand(2, 3, 32, 64) * 0.5 + 0.3                          # mean 0.55: not night
@@ -294,7 +295,7 @@ def test_pretrain_writes_weights_that_load_into_base_and_ppm(tmp_path) -> None:
     from safetensors.torch import load_file
 
     from physdepth.config import ModelConfig
-    from physdepth.pretrain import PretrainBudget, pretrain, pretrained_overrides
+    from physdepth.training.pretrain import PretrainBudget, pretrain, pretrained_overrides
     summary = pretrain(tmp_path, ModelConfig(), PretrainBudget(steps=3, height=32, width=64,
                                                                batch_size=2, val_images=2),
                        progress=False)
@@ -323,11 +324,11 @@ def test_pretrain_writes_weights_that_load_into_base_and_ppm(tmp_path) -> None:
         assert head and not any(k.startswith(head + ".") for k in file), name
     # The PPM fusion starts at zero: PhysDepth from the start predicts what the base does.
     x = torch.rand(1, 3, 32, 64)
-    torch.testing.assert_close(physdepth.eval()(x).depth, base.eval()(x).depth, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(physdepth.evaluation()(x).depth, base.eval()(x).depth, rtol=1e-4, atol=1e-4)
 
 
 def _save_run(tmp_path, overrides: list[str]):
-    from physdepth.checkpoint import save_weights
+    from physdepth.models.checkpoint import save_weights
     cfg = apply_overrides(Config(), ["data.height=32", "data.width=64", *overrides])
     torch.manual_seed(0)
     run = tmp_path / "run"
@@ -340,9 +341,9 @@ def test_evaluate_prints_d_r_metrics_and_runs_the_dark_channel_reference(tmp_pat
     import json
 
     from physdepth.cli import main
-    from physdepth.data.synthetic import write_synthetic
-    from physdepth.eval.metrics import depth_metrics
-    from physdepth.inference import load
+    from physdepth.data.synth.dataset import write_synthetic
+    from physdepth.evaluation.metrics import depth_metrics
+    from physdepth.runtime.load import load
     data = write_synthetic(tmp_path / "fog", condition="fog", sequences=3, frames=4, width=64,
                            height=32, progress=False)
     run = _save_run(tmp_path, [])
@@ -352,7 +353,7 @@ def test_evaluate_prints_d_r_metrics_and_runs_the_dark_channel_reference(tmp_pat
     assert "d_R (the PPM's Beer–Lambert depth" in capsys.readouterr().out
     saved = json.loads(out.read_text())
     # d_R's numbers are those of the model's own d_R map, scored independently here.
-    from physdepth.data.folder import FolderDataset
+    from physdepth.data.readers.folder import FolderDataset
     ds = FolderDataset(data, "test", 32, 64, with_sources=False)
     phys = load(run).physics_predictor()
     values = [depth_metrics(phys(s["image"][None])[0, 0].numpy(), s["depth"][0].numpy()) for s in ds]
@@ -374,7 +375,7 @@ def test_study_takes_the_dark_channel_reference(tmp_path) -> None:
     import json
 
     from physdepth.cli import main
-    from physdepth.data.synthetic import write_synthetic
+    from physdepth.data.synth.dataset import write_synthetic
     data = write_synthetic(tmp_path / "night", condition="night", sequences=3, frames=4, width=64,
                            height=32, progress=False)
     assert main(["study", "--model", "dcp", "--data", f"folder:{data}", "--height", "32", "--width", "64",
@@ -389,8 +390,8 @@ def test_study_takes_the_dark_channel_reference(tmp_path) -> None:
     # hand (I·t + A·(1 − t), t = exp(−β·D), holes at the hole depth), scored under the protocol.
     import numpy as np
 
-    from physdepth.data.folder import FolderDataset
-    from physdepth.eval.metrics import depth_metrics
+    from physdepth.data.readers.folder import FolderDataset
+    from physdepth.evaluation.metrics import depth_metrics
     ds = FolderDataset(data, "test", 32, 64, with_sources=False)
     airlight = torch.tensor(study["airlight"], dtype=torch.float32).view(3, 1, 1)
     assert study["airlight"] == pytest.approx([0.1, 0.1, 0.1])
@@ -424,8 +425,8 @@ def test_study_takes_the_dark_channel_reference(tmp_path) -> None:
 def test_koschmieder_rows_start_with_most_of_a_fog_frame_in_the_rca_mask() -> None:
     """At λ = 1 the start's I0 = 1.48 lies above any airlight and nearly no pixel inverts (the
     first fog run trained on an empty mask); the ablation's Koschmieder rows start I0 below A."""
-    from physdepth.ablate import ROWS
-    from physdepth.data.synthetic import SyntheticDataset
+    from physdepth.experiments.ablation import ROWS
+    from physdepth.data.synth.dataset import SyntheticDataset
     row = next(r for r in ROWS if "Koschmieder" in r.label and "attached" in r.label)
     ds = SyntheticDataset("fog", "train", num_samples=4, height=64, width=128, seed=3, with_sources=False)
     x = torch.stack([ds[i]["image"] for i in range(4)])

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from physdepth.physics_report import format_physics_report, mean_ci, plot_curves, verdict
+from physdepth.experiments.physics_report import format_physics_report, mean_ci, plot_curves, verdict
 
 
 def _run(label: str, seed: int, cond: str, test: float, d_r: float | None = None) -> dict:
@@ -77,7 +77,7 @@ def test_records_without_a_code_version_are_refused_and_unknown_versions_never_p
     import json
 
     from physdepth.errors import UserError
-    from physdepth.physics_report import load_records
+    from physdepth.experiments.physics_report import load_records
     code = {"code": {"commit": "a" * 40, "dirty": False}}
     (tmp_path / "a.json").write_text(json.dumps({**_run("base", 0, "night", 0.4), **code}))
     assert [r["label"] for r in load_records(tmp_path)] == ["base"]

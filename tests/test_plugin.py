@@ -1,4 +1,4 @@
-"""Tests of the plug-in (physdepth.plugin) and the Monodepth2-style ResNet-18 host.
+"""Tests of the plug-in (physdepth.models.plugin) and the Monodepth2-style ResNet-18 host.
 
 The central claim: the PPM + its losses plug into a depth model they have never seen. The tiny
 encoder/decoder below is written here, independent of the library's networks; wrapped in both
@@ -14,15 +14,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from physdepth.config import Config
-from physdepth.data.synthetic import SyntheticDataset
+from physdepth.data.synth.dataset import SyntheticDataset
 from physdepth.errors import UserError
 from physdepth.losses.objective import compute_losses
 from physdepth.models.hosts import Monodepth2ResNet18
 from physdepth.models.output import DepthOutput
-from physdepth.build import build_model as from_config
+from physdepth.models.build import build_model as from_config
 from physdepth.models.pose import PoseNet
 from physdepth.models.ppm import PhysicalPriorModule
-from physdepth.plugin import FusionHost, FusionPlugin, HostModel, RefinePlugin, build_plugged
+from physdepth.models.plugin import FusionHost, FusionPlugin, HostModel, RefinePlugin, build_plugged
 
 PPM_CHANNELS = {8: 80, 16: 160, 32: 320}     # convnext_atto stages 2-4
 

@@ -6,7 +6,6 @@ Models are tiny and untrained (random weights, 64×96 input), so these tests che
 shapes and numerics, not depth quality."""
 from __future__ import annotations
 
-import ast
 import contextlib
 import io
 from pathlib import Path
@@ -16,13 +15,14 @@ import pytest
 import torch
 from PIL import Image, ImageOps
 
-from physdepth.checkpoint import save_weights
+from physdepth.models.checkpoint import save_weights
 from physdepth.cli import main
 from physdepth.config import Config
 from physdepth.errors import UserError
-from physdepth.inference import Predictor, load
+from physdepth.runtime.pytorch import Predictor
+from physdepth.runtime.load import load
 from physdepth.models.physdepth import PhysDepth, model_config
-from physdepth.video import read_image
+from physdepth.files.images import read_photo
 
 H, W = 64, 96
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,27 +95,19 @@ def _count_frames(path: Path) -> tuple[int, int, int]:
     return n, *shape
 
 
-# ----------------------------------------------------------------------------- import graph
-def _module_imports(path: Path) -> set[str]:
-    """Relative physdepth modules imported at module level (not inside functions)."""
-    names = set()
-    for node in ast.parse(path.read_text()).body:
-        if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module:
-            names.add(node.module.split(".")[0])
-    return names
-
-
-def test_inference_and_export_do_not_import_each_other():
-    pkg = ROOT / "physdepth"
-    assert "inference" not in _module_imports(pkg / "export.py")
-    assert "export" not in _module_imports(pkg / "inference.py")
-    assert not {"inference", "export"} & _module_imports(pkg / "predictor_base.py")
+# ----------------------------------------------------------------------------- the runtimes
+def test_every_runtime_is_a_predictor_behind_physdepth_load():
+    """The import graph itself (no circle, nothing importing up the floors) is
+    tests/test_architecture.py's; here: one `load`, one base class, the names physdepth exports."""
     import physdepth
-    import physdepth.export as export
-    import physdepth.inference as inference
-    assert issubclass(export.OnnxPredictor, inference.PredictorBase)
-    assert physdepth.load is inference.load and physdepth.OnnxPredictor is export.OnnxPredictor
-    assert physdepth.Predictor is inference.Predictor
+    import physdepth.runtime.load as load_mod
+    import physdepth.runtime.onnxruntime as onnxruntime
+    import physdepth.runtime.pytorch as pytorch
+    from physdepth.runtime.base import PredictorBase
+    assert issubclass(onnxruntime.OnnxPredictor, PredictorBase)
+    assert issubclass(pytorch.Predictor, PredictorBase)
+    assert physdepth.load is load_mod.load and physdepth.OnnxPredictor is onnxruntime.OnnxPredictor
+    assert physdepth.Predictor is pytorch.Predictor
 
 
 # ----------------------------------------------------------------------------- --out
@@ -167,7 +159,7 @@ def test_save_physics_writes_d_r(run_dir, tmp_path):
     assert d_r.shape == (50, 70) and d_r.dtype == np.float32 and np.isfinite(d_r).all()
     assert np.asarray(Image.open(tmp_path / "o" / "a_dR.png")).shape == (50, 70, 3)
     predictor = load(run_dir)
-    expected = predictor.physics_predictor().predict(read_image(img))
+    expected = predictor.physics_predictor().predict(read_photo(img))
     np.testing.assert_allclose(d_r, expected, rtol=1e-5, atol=1e-5)
 
 
@@ -292,4 +284,4 @@ def test_exif_orientation_matches_pil(tmp_path, orientation):
     Image.fromarray(rgb).save(path, exif=exif)
     with Image.open(path) as img:
         expected = np.asarray(ImageOps.exif_transpose(img).convert("RGB"))
-    np.testing.assert_array_equal(read_image(path), expected)
+    np.testing.assert_array_equal(read_photo(path), expected)

@@ -2,7 +2,7 @@
 native bf16 warns.
 
 Each command runs through the CLI's ``main`` in-process. What would train is replaced by a stub
-that saves an UNTRAINED tiny model with ``physdepth.checkpoint.save_weights`` (train's ``fit``,
+that saves an UNTRAINED tiny model with ``physdepth.models.checkpoint.save_weights`` (train's ``fit``,
 pretrain's ``pretrain``, ablate's per-row training and data rendering), and export's exporter by
 one that returns a real report: the command layer around it — its progress bar and its closing
 lines — runs as it does for real. evaluate, study and predict run for real on the tiny model at
@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 import torch
 
-import physdepth.train as train_mod
-from physdepth.checkpoint import save_weights
+import physdepth.training.module as train_mod
+from physdepth.models.checkpoint import save_weights
 from physdepth.cli import main
 from physdepth.config import Config, apply_overrides
 from physdepth.models.physdepth import PhysDepth
@@ -123,8 +123,8 @@ def test_predict_images_and_video_show_bars_and_name_their_outputs(checkpoint, t
 def test_export_quantize_shows_elapsed_time_and_names_the_file(checkpoint, tmp_path, monkeypatch) -> None:
     """The exporter stands in: tracing, exporting, calibrating take a minute (test_export.py
     runs them); the command's elapsed-time line and closing lines are what is checked."""
-    import physdepth.export as export_mod
-    from physdepth.quantize import DepthError, QuantizeReport
+    import physdepth.export.onnx as export_mod
+    from physdepth.export.quantize import DepthError, QuantizeReport
     target = tmp_path / "model-int8.onnx"
 
     def export_onnx(checkpoint_or_model, out_path, *args, **kwargs):
@@ -144,8 +144,8 @@ def test_export_quantize_shows_elapsed_time_and_names_the_file(checkpoint, tmp_p
 
 
 def test_pretrain_names_its_weight_files(tmp_path, monkeypatch) -> None:
-    import physdepth.pretrain as pretrain_mod
-    from physdepth.io import write_json_atomic
+    import physdepth.training.pretrain as pretrain_mod
+    from physdepth.files.atomic import write_json_atomic
     files = {"encoder_weights": "encoder.safetensors", "decoder_weights": "decoder.safetensors",
              "ppm_weights": "ppm.safetensors"}
 
@@ -164,7 +164,7 @@ def test_pretrain_names_its_weight_files(tmp_path, monkeypatch) -> None:
 
 
 def test_ablate_counts_its_runs_and_names_what_it_wrote(tmp_path, monkeypatch) -> None:
-    import physdepth.ablate as ablate_mod
+    import physdepth.experiments.ablation as ablate_mod
     metrics = {"abs_rel": 0.3, "sq_rel": 2.0, "rmse": 6.0, "a1": 0.5}
     monkeypatch.setattr(ablate_mod, "prepare_data", lambda out, condition, budget: out / condition)
     monkeypatch.setattr(ablate_mod, "constant_reference", lambda root, budget: dict(metrics))
@@ -186,7 +186,7 @@ def test_ablate_counts_its_runs_and_names_what_it_wrote(tmp_path, monkeypatch) -
 def test_bf16_on_a_cpu_without_native_bf16_warns_once(monkeypatch, caplog, tmp_path) -> None:
     monkeypatch.setattr(train_mod, "_BF16_WARNED", False)
     monkeypatch.setattr(train_mod, "cpu_has_native_bf16", lambda: False)
-    caplog.set_level(logging.WARNING, logger="physdepth.train")
+    caplog.set_level(logging.WARNING, logger="physdepth.training.module")
     cfg = small_config("train.precision=bf16-mixed", "train.accelerator=cpu")
     train_mod.make_trainer(cfg, tmp_path)
     train_mod.make_trainer(cfg, tmp_path)

@@ -18,7 +18,7 @@ from fixtures_datasets import (KITTI_DATE, KITTI_DRIVE, KITTI_MIXED_SIZES, KITTI
 from numpy_reference import reference_metrics
 from physdepth.cli import main
 
-evaluate_mod = importlib.import_module("physdepth.eval.evaluate")  # physdepth.eval.evaluate is also a function
+evaluate_mod = importlib.import_module("physdepth.evaluation.evaluate")  # physdepth.evaluation.evaluate is also a function
 MAKERS = {"kitti": make_kitti, "robotcar": make_robotcar, "nuscenes": make_nuscenes}
 # What each reader documents as its evaluation protocol (min_depth 1e-3 m and median scaling for all).
 EXPECTED_PROTOCOL = {"kitti": dict(crop="garg", max_depth=80.0), "robotcar": dict(crop=None, max_depth=50.0),
@@ -63,7 +63,7 @@ def _evaluate_cli(spec, run, out, monkeypatch, extra=()):
 
 def _check_against_reference(result, dataset, run, protocol):
     """Every per-image row and the means equal the NumPy reference on the same predictions."""
-    from physdepth.inference import load
+    from physdepth.runtime.load import load
     predictor = load(run)
     rows = {r["name"]: r for r in result["per_image"]}
     assert len(rows) == result["count"] == len(dataset)
@@ -113,9 +113,9 @@ def test_evaluate_batches_kitti_ground_truth_of_mixed_sizes(runs, tmp_path, monk
 
 def test_library_evaluate_and_study_batch_mixed_sizes(tmp_path):
     """The library functions batch mixed-size ground truth by default too."""
-    from physdepth.data.kitti import KittiDataset
-    from physdepth.eval.evaluate import Protocol, evaluate
-    from physdepth.study import attenuation_study
+    from physdepth.data.readers.kitti import KittiDataset
+    from physdepth.evaluation.evaluate import Protocol, evaluate
+    from physdepth.evaluation.study import attenuation_study
     root = make_kitti_mixed_sizes(tmp_path / "k")
     data = KittiDataset(root, "test", 64, 128, with_sources=False)
     calls = []
@@ -138,8 +138,8 @@ def test_training_batches_kitti_ground_truth_of_mixed_sizes(tmp_path, monkeypatc
     """KITTI's train ground truth differs in size from date to date: a training batch holding
     two sizes trains, with the maps kept as a list (collate_samples), also with Model B, whose
     attenuation reads the ground truth."""
-    import physdepth.train as train_mod
-    from physdepth.data.kitti import KittiDataset
+    import physdepth.training.module as train_mod
+    from physdepth.data.readers.kitti import KittiDataset
     root = make_kitti(tmp_path / "k")
     gt_dir = root / KITTI_DATE / KITTI_DRIVE / "proj_depth" / "groundtruth" / "image_02"
     _save_depth_png(gt_dir / f"{2:010d}.png", gt_pattern(20, 64, 2))   # frame 2: half size

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from physdepth.data.kitti import KittiDataset
-from physdepth.data.nuscenes import NOMINAL_K, NuScenesDataset, lidar_depth_map, quaternion_matrix, rigid
-from physdepth.data.robotcar import RobotCarDataset
-from physdepth.data.triplets import crop_depth, read_chunks, resolve_crop
+from physdepth.data.readers.kitti import KittiDataset
+from physdepth.data.readers.nuscenes import NOMINAL_K, NuScenesDataset, lidar_depth_map, quaternion_matrix, rigid
+from physdepth.data.readers.robotcar import RobotCarDataset
+from physdepth.data.readers.triplets import crop_depth, read_chunks, resolve_crop
 from physdepth.errors import DataError, UserError
 
 from fixtures_datasets import (KITTI_DATE, KITTI_DRIVE, KITTI_TAG, KITTI_TEST, KITTI_TRAIN_USABLE, NS_GT_SIZE,
@@ -266,7 +266,7 @@ def test_nuscenes_lidar_projection_geometry():
 
 
 def test_nuscenes_devkit_missing_is_a_user_error(tmp_path, monkeypatch):
-    from physdepth.data.nuscenes import NuScenesDevkitDataset
+    from physdepth.data.readers.nuscenes import NuScenesDevkitDataset
     monkeypatch.setitem(sys.modules, "nuscenes", None)   # import fails even where it is installed
     with pytest.raises(UserError, match=r"pip install physdepth\[nuscenes\]"):
         NuScenesDevkitDataset(tmp_path, "train")
@@ -304,7 +304,7 @@ def test_default_collate_with_workers(kitti, robotcar, nuscenes, workers):
 
 def test_collate_keeps_ground_truth_of_different_sizes_as_a_list():
     from physdepth.data.sample import make_sample
-    from physdepth.data.triplets import collate_samples
+    from physdepth.data.readers.triplets import collate_samples
     img = np.zeros((8, 16, 3), np.float32)
     a = make_sample(img, [], np.eye(3), depth=np.ones((375, 1242), np.float32), name="a")
     b = make_sample(img, [], np.eye(3), depth=np.ones((370, 1224), np.float32), name="b")

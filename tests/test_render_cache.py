@@ -1,4 +1,4 @@
-"""The on-disk cache of rendered synthetic samples (physdepth/data/render_cache.py).
+"""The on-disk cache of rendered synthetic samples (physdepth/data/synth/cache.py).
 
 A cached sample is bit-identical to a fresh render and a second dataset reads it instead of
 rendering (renders counted); the key separates what changes the pixels (the world's version
@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import torch
 
-import physdepth.data.synthetic as synthetic
+import physdepth.data.synth.dataset as synthetic
 from physdepth.cli import main
-from physdepth.data import render_cache, synth_render
-from physdepth.data.render_cache import (default_cache_dir, resolve_cache_dir, usage,
+from physdepth.data.synth import cache as render_cache, render as synth_render
+from physdepth.data.synth.cache import (default_cache_dir, resolve_cache_dir, usage,
                                          world_version)
-from physdepth.data.synthetic import SyntheticDataset
+from physdepth.data.synth.dataset import SyntheticDataset
 from physdepth.errors import UserError
 
 H, W = 32, 96

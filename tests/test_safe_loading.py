@@ -17,10 +17,10 @@ import pytest
 import torch
 from PIL import Image
 
-from physdepth.checkpoint import load_model
+from physdepth.models.checkpoint import load_model
 from physdepth.cli import main
 from physdepth.errors import DataError, UserError
-from physdepth.safe_pickle import UnsafePickleError, load_npz_array, loads_numpy
+from physdepth.files.safe_pickle import UnsafePickleError, load_npz_array, loads_numpy
 
 
 class WritesMarker:
@@ -149,7 +149,7 @@ def test_malicious_gt_depths_npz_is_refused_without_running(payload_cls, tmp_pat
 def test_kitti_reader_refuses_malicious_npz(tmp_path):
     from fixtures_datasets import make_kitti
 
-    from physdepth.data.kitti import KittiDataset
+    from physdepth.data.readers.kitti import KittiDataset
     root = make_kitti(tmp_path / "kitti")
     marker = tmp_path / "MARKER"
     good = KittiDataset(root, split="test", height=32, width=96, with_sources=False)
@@ -190,8 +190,8 @@ def test_npz_errors_name_the_file(tmp_path):
 # ------------------------------------------------------------------ never half-written
 def test_failure_mid_write_leaves_no_partial_output(tmp_path, monkeypatch):
     """A crash while the bytes are being written leaves neither the file nor a temporary."""
-    from physdepth import io as pio
-    from physdepth import viz
+    from physdepth.files import atomic as pio
+    from physdepth.files import depthmaps as viz
 
     target = tmp_path / "out"
 

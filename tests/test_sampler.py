@@ -47,7 +47,7 @@ def test_training_resumes_the_data_order_at_the_checkpoint_step(monkeypatch):
 
     from physdepth.config import Config
     from physdepth.models.physdepth import model_config
-    from physdepth.train import PhysDepthModule
+    from physdepth.training.module import PhysDepthModule
     size, steps, bs = 10, 9, 3
     cfg = Config()
     cfg.model = model_config("tiny", use_ppm=False)

@@ -26,11 +26,11 @@ import torch.nn.functional as F
 from safetensors import safe_open
 from safetensors.torch import load_file
 
-import physdepth.train as train_mod
+import physdepth.training.module as train_mod
 from physdepth.cli import main
 from physdepth.config import Config, apply_overrides, apply_preset
 from physdepth.errors import UserError
-from physdepth.train import PhysDepthModule, lr_factor
+from physdepth.training.module import PhysDepthModule, lr_factor
 from global_state import restored_global_state
 
 pytestmark = pytest.mark.usefixtures("one_thread")   # tests/conftest.py
@@ -164,7 +164,7 @@ _NET: dict = {}
 
 def _small_net(cfg: Config) -> torch.nn.Module:
     if "net" not in _NET:
-        from physdepth.build import build_model
+        from physdepth.models.build import build_model
         torch.manual_seed(0)
         _NET["net"] = build_model(cfg)
     return _NET["net"]
@@ -279,9 +279,9 @@ def test_select_ema_saves_and_validates_the_average(runs):
     record = selected(run)
     assert record["mode"] == "ema" and record["step"] == 2 and record["updates"] == 2
     # validation at step 2 scored these weights: its abs_rel, recomputed from model.safetensors
-    from physdepth.checkpoint import load_model
+    from physdepth.models.checkpoint import load_model
     from physdepth.data.registry import build_dataset
-    from physdepth.eval.metrics import depth_metrics
+    from physdepth.evaluation.metrics import depth_metrics
     model, cfg = load_model(run / "model.safetensors")
     data = build_dataset("synth:night", "val", 32, 96, with_sources=False, num_samples=2, seed=0)
     scores = []

@@ -3,7 +3,7 @@
 Lightning's signal connector, at a Trainer's teardown, re-registers for every signal what
 `signal.getsignal` returned before: SIG_DFL for SIGSEGV & co. when faulthandler installed its
 handler from C. So after one in-process `fit`, a crash printed no traceback (the suite's
-segfaults did not name their test). physdepth.train.fit keeps the handlers; tests/conftest.py
+segfaults did not name their test). physdepth.training.module.fit keeps the handlers; tests/conftest.py
 fails any test that leaves them changed.
 """
 from __future__ import annotations

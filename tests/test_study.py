@@ -10,10 +10,12 @@ import pytest
 import torch
 
 from physdepth.errors import UserError
-from physdepth.eval import Protocol
-from physdepth.io import atomic_open, write_json_atomic
-from physdepth.study import (DEFAULT_BETAS, attenuate, attenuation_study, covariance,
-                             parse_airlight, parse_betas, pearson, plot_study, validate_betas)
+from physdepth.evaluation import Protocol
+from physdepth.files.atomic import atomic_open, write_json_atomic
+from physdepth.evaluation.study import (DEFAULT_BETAS, attenuation_study, covariance,
+                                        parse_airlight, parse_betas, pearson, plot_study,
+                                        validate_betas)
+from physdepth.physics.attenuation import attenuate
 
 H, W = 6, 8
 GREY = 0.6  # every test image is this grey: the attenuated value then tells t, hence beta
@@ -238,7 +240,7 @@ def test_plot_and_json_are_written_atomically(tmp_path):
 # ---------------------------------------------------------------- the command
 def _run_study(tmp_path, monkeypatch, data, extra):
     import physdepth.data.registry as registry
-    from physdepth.commands import study as cmd
+    from physdepth.cli.commands import study as cmd
     monkeypatch.setattr(registry, "build_dataset", lambda spec, split, h, w, with_sources: data)
     parser = argparse.ArgumentParser()
     cmd.add_arguments(parser)
@@ -267,7 +269,7 @@ not_a_function = 3
 
 
 def test_study_command_with_checkpoint_and_user_callable(tmp_path, monkeypatch, capsys):
-    import physdepth.inference as inference
+    import physdepth.runtime.load as inference
 
     data = [_scene(i) for i in range(3)]
 
@@ -313,7 +315,7 @@ def test_study_command_failure_leaves_no_files(tmp_path, monkeypatch):
 
 def test_study_command_on_a_real_trained_checkpoint(tmp_path, capsys):
     """`physdepth study --checkpoint RUN` on a run trained (one step) through the library, with
-    the real physdepth.inference.load: at β = 0 the study's AbsRel is the evaluation's AbsRel,
+    the real physdepth.runtime.pytorch.load: at β = 0 the study's AbsRel is the evaluation's AbsRel,
     computed here in NumPy from the checkpoint's own predictions."""
     import torch.nn.functional as F
 
@@ -321,8 +323,8 @@ def test_study_command_on_a_real_trained_checkpoint(tmp_path, capsys):
     from physdepth.cli import main
     from physdepth.config import Config, apply_overrides
     from physdepth.data.registry import build_dataset
-    from physdepth.inference import load
-    from physdepth.train import fit
+    from physdepth.runtime.load import load
+    from physdepth.training.module import fit
 
     torch.set_num_threads(1)
     run = tmp_path / "run"

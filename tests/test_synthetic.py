@@ -11,11 +11,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from physdepth.commands import synth as synth_cmd
-from physdepth.data.folder import FolderDataset, read_split
-from physdepth.data.synth_render import CONDITIONS, Condition, RAYLEIGH_RATIO, shade
-from physdepth.data.synth_scene import POLE, Boxes, cast_rays, intrinsics, make_street
-from physdepth.data.synthetic import (SyntheticDataset, render_frames, render_sequence, scene_for,
+from physdepth.cli.commands import synth as synth_cmd
+from physdepth.data.readers.folder import FolderDataset, read_split
+from physdepth.data.synth.render import CONDITIONS, Condition, RAYLEIGH_RATIO, shade
+from physdepth.data.synth.scene import POLE, Boxes, cast_rays, intrinsics, make_street
+from physdepth.data.synth.dataset import (SyntheticDataset, render_frames, render_sequence, scene_for,
                                       write_synthetic)
 from physdepth.errors import UserError
 

@@ -1,57 +1,11 @@
 """The sample structure every dataset yields, and the helpers that build it consistently."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image
 
-from ..errors import DataError
-
-
-# Images above this many pixels are refused (read from the header, before decoding): a
-# 16 MP float32 RGB copy already takes 190 MB, and the network works at training size anyway.
-MAX_PIXELS = 16_000_000
-
-
-def load_rgb(path: str | Path) -> np.ndarray:
-    """Read an image file as float32 RGB (H, W, 3) in [0, 1].
-
-    Grayscale, palette, RGBA (alpha dropped) and 16-bit images are converted (the file's
-    content decides the format, not its extension); only the documented formats are opened
-    (physdepth.video.IMAGE_FORMATS: PNG, JPEG, BMP, TIFF, WebP); unreadable, empty, other
-    formats, smaller than 8×8 or larger than MAX_PIXELS files raise DataError naming the file.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: image file not found")
-    if path.stat().st_size == 0:
-        raise DataError(f"{path}: image file is empty (0 bytes)")
-    from ..video import check_image_format
-    check_image_format(path)  # only the documented formats (README): no other PIL decoder sees the file
-    try:
-        with Image.open(path) as img:
-            w, h = img.size
-            if w * h > MAX_PIXELS:  # from the header, before decoding: refuse instead of swapping
-                raise DataError(f"{path}: image is {w}x{h} ({w * h / 1e6:.1f} MP), above the "
-                                f"{MAX_PIXELS / 1e6:g} MP limit (physdepth.data.sample.MAX_PIXELS); "
-                                "downscale it first")
-            img.load()
-            if img.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
-                # 16-bit / 32-bit grayscale: scale by the range the values use (float TIFFs
-                # usually hold [0, 1]; convert("RGB") would truncate them to black).
-                arr = np.nan_to_num(np.asarray(img, dtype=np.float32))
-                peak = float(arr.max()) if arr.size else 0.0
-                arr = arr / (65535.0 if peak > 255 else 255.0 if peak > 1 else 1.0)
-                arr = np.repeat(arr[..., None], 3, axis=2)
-            else:
-                arr = np.asarray(img.convert("RGB"), dtype=np.float32) / 255.0
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
-        raise DataError(f"{path}: cannot decode image ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
-    if arr.shape[0] < 8 or arr.shape[1] < 8:
-        raise DataError(f"{path}: image is too small ({arr.shape[1]}x{arr.shape[0]}, need at least 8x8)")
-    return np.clip(arr, 0.0, 1.0)
+from physdepth.errors import DataError
 
 
 def to_chw(image: np.ndarray) -> torch.Tensor:

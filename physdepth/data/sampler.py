@@ -6,7 +6,7 @@ from collections.abc import Iterator
 
 import torch
 
-from ..rng import stream_seed
+from physdepth.rng import stream_seed
 
 
 class ResumableSampler(torch.utils.data.Sampler[int]):

@@ -5,4 +5,4 @@ the PPM's d_R map, a fog slider with AbsRel against β, and depth video.
 Install with ``pip install -e ".[demo]"``."""
 from __future__ import annotations
 
-from .core import DemoModel, analyse, fog_lab, load_upload, resolve_models, sample  # noqa: F401
+from physdepth.demo.core import DemoModel, analyse, fog_lab, load_upload, resolve_models, sample  # noqa: F401

@@ -26,7 +26,7 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
-from . import core
+from physdepth.demo import core
 
 log = logging.getLogger(__name__)
 

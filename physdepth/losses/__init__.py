@@ -2,12 +2,12 @@
 from physdepth.losses.objective import compute_losses, photometric_term, smoothness_term
 from physdepth.losses.photometric import (PhotometricResult, photometric_loss, reprojection_error,
                                           select_channels, ssim)
-from physdepth.losses.rca import FORMS, attenuation_forward, rca_depth, rca_loss
+from physdepth.losses.rca import rca_loss
 from physdepth.losses.smoothness import smoothness_loss
 from physdepth.losses.velocity import velocity_loss
 
 __all__ = [
-    "FORMS", "PhotometricResult", "attenuation_forward", "compute_losses", "photometric_loss",
-    "photometric_term", "rca_depth", "rca_loss", "reprojection_error", "select_channels",
+    "PhotometricResult", "compute_losses", "photometric_loss",
+    "photometric_term", "rca_loss", "reprojection_error", "select_channels",
     "smoothness_loss", "smoothness_term", "ssim", "velocity_loss",
 ]

@@ -7,7 +7,7 @@ nearest upsampling x2, concatenation of the encoder skip, a 3x3 conv + ELU; refl
 sigmoid disparity heads at 4 scales). Disparity logits map to depth with the project's convention
 (``physdepth.models.decoder.logits_to_depth``: depth = 1 / (alpha*sigmoid + beta)).
 
-It implements the *fusion* protocol of ``physdepth.plugin.FusionHost``: ``encode`` / ``decode``
+It implements the *fusion* protocol of ``physdepth.models.plugin.FusionHost``: ``encode`` / ``decode``
 with optional extra skip features keyed by stride, ``extra_skip_strides`` and
 ``enable_extra_skips``. Extra features are concatenated after the map (and encoder skip) of their
 stride, so enabling them widens the first convolution of the stage that consumes that stride.
@@ -167,7 +167,7 @@ class Monodepth2Decoder(nn.Module):
 
 
 class Monodepth2ResNet18(nn.Module):
-    """Monodepth2-style ResNet-18 depth network; a fusion host for ``physdepth.plugin``.
+    """Monodepth2-style ResNet-18 depth network; a fusion host for ``physdepth.models.plugin``.
 
     Args:
         min_depth, max_depth: depth range (depth = 1 / (alpha*sigmoid + beta)).

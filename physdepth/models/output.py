@@ -6,9 +6,9 @@ from typing import Any
 
 import torch
 
-from physdepth.losses.rca import rca_depth
+from physdepth.physics.attenuation import rca_depth
 from physdepth.models.encoders import crop_to
-from physdepth.physics import rca_airlight
+from physdepth.physics.dark_channel import rca_airlight
 
 
 @dataclass
@@ -25,7 +25,7 @@ class DepthOutput:
         lam: (B,1,H,W) lambda of I0 = exp(g*lambda - 1) (None without PPM).
         red: (B,C,H,W) the PPM input channels (None without PPM).
         airlight: (B,1,1,1) airlight A in the space of f(R), NIGHT_AIRLIGHT on a night frame
-            (RCA form ``koschmieder`` only; physdepth.physics.rca_airlight).
+            (RCA form ``koschmieder`` only; physdepth.physics.dark_channel.rca_airlight).
     """
 
     depth: torch.Tensor
@@ -49,7 +49,7 @@ def attach_physics(out: DepthOutput, ppm: Any, image: torch.Tensor, channels: li
         return out
     out.f_r, out.mu, out.lam = (crop_to(t, size) for t in (ppm.f_r, ppm.mu, ppm.lam))
     if form == "koschmieder":
-        # A in the space of f(R) (not raw RGB), fixed at night (physdepth.physics.rca_airlight)
+        # A in the space of f(R) (not raw RGB), fixed at night (physdepth.physics.dark_channel.rca_airlight)
         out.airlight = rca_airlight(image, out.f_r)
     out.d_r = rca_depth(out.f_r, out.mu, out.lam, g=g, form=form, max_depth=max_depth,
                         airlight=out.airlight)

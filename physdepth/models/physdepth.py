@@ -33,7 +33,7 @@ class PhysDepth(nn.Module):
     ``forward`` and all outputs are cropped back to the input size (scale i to ceil(size/2^i)).
 
     ``rca_form`` and ``rca_g`` (attributes, default "exp" and 1.3938) choose how ``d_r`` is
-    computed from f(R), mu, lam; :func:`physdepth.build.build_model` sets them from the loss
+    computed from f(R), mu, lam; :func:`physdepth.models.build.build_model` sets them from the loss
     config. ``rca_outputs=False`` (a run without the RCA term) builds the PPM's features only.
 
     ``seed`` (training passes ``train.seed``): each submodule (encoder, neck, attention, ppm,

@@ -14,10 +14,12 @@ from pathlib import Path
 
 import timm
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch import nn
 
 from physdepth.errors import UserError
+from physdepth.files.safetensors import read_safetensors_header, write_safetensors
+from physdepth.models.encoders import is_classifier_key
 
 HEAD_PARTS = ("neck", "attention", "decoder")
 
@@ -30,7 +32,6 @@ def timm_state_dict(features_model: nn.Module, name: str, in_chans: int) -> dict
     classifier is left out (it would hold random numbers: 2 MB for ResNet-18); timm drops a
     missing classifier on load, as for any checkpoint of another class count. Other tensors
     the feature pyramid lacks (e.g. a head norm) keep the plain model's initial values."""
-    from .encoders import is_classifier_key
     plain = timm.create_model(name, pretrained=False, in_chans=in_chans).state_dict()
     feats = features_model.state_dict()
     out = {k: v for k, v in plain.items() if not is_classifier_key(name, k)}
@@ -42,14 +43,10 @@ def timm_state_dict(features_model: nn.Module, name: str, in_chans: int) -> dict
     return out
 
 
-def save_weights(state: dict[str, torch.Tensor], path: str | Path) -> Path:
-    """Write a state dict as safetensors (atomically: a temp file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    save_file({k: v.detach().cpu().contiguous() for k, v in state.items()}, str(tmp))
-    tmp.replace(path)
-    return path
+def save_part_weights(state: dict[str, torch.Tensor], path: str | Path) -> Path:
+    """Write the weights of one part of a network (a backbone, the depth head) as safetensors,
+    without a config: the files ``model.encoder_weights`` and its siblings name."""
+    return write_safetensors(state, path)
 
 
 def depth_head_state(model: nn.Module) -> dict[str, torch.Tensor]:
@@ -67,7 +64,6 @@ def load_depth_head_weights(model: nn.Module, path: str | Path) -> None:
     path = Path(path).expanduser()
     if not path.is_file():
         raise UserError(f"{path}: decoder weight file not found")
-    from physdepth.checkpoint import read_safetensors_header
     read_safetensors_header(path)  # declared sizes checked against the caps before loading
     try:
         saved = load_file(str(path))

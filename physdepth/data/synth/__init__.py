@@ -1,0 +1,1 @@
+"""The built-in synthetic adverse-condition street world: scene, rendering, dataset and cache."""

@@ -1,0 +1,1 @@
+"""The paper's experiments as code: the ablation rows and the report of the deciding run."""
