@@ -1,4 +1,4 @@
-"""Accuracy against latency (issue 16): every preset and lean candidate as a point (test abs_rel
+"""Accuracy against latency: every preset and lean candidate as a point (test abs_rel
 on synthetic night at the ablation budget, mean ± sample std over seeds, against its batch-1
 192x640 CPU latency), the Monodepth2 ResNet-18 host as the latency reference.
 
@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parent
 HOST = "ResNet-18 (Monodepth2)"
 
 
-REFERENCE = "tiny"   # the preset a faster default must match in accuracy (issue 16)
+REFERENCE = "tiny"   # the preset a faster default must match in accuracy
 
 
 def accuracy(records: Path) -> dict[str, dict[int, float]]:
@@ -35,7 +35,7 @@ def accuracy(records: Path) -> dict[str, dict[int, float]]:
 
 def against_reference(scores: dict[int, float], ref: dict[int, float]) -> dict[str, object]:
     """Paired differences to the reference preset over the seeds both have (mean and 95 %
-    t-interval, ddof = 1) and the verdict of issue 16's accuracy condition: "within spread" when
+    t-interval, ddof = 1) and the verdict of the accuracy condition on a faster default: "within spread" when
     the candidate's mean lies within the reference's seed spread (its mean + one sample std) and
     the paired interval does not lie wholly above 0; "worse" when either fails (same-seed runs
     share their scenes, so a paired interval above 0 is a consistent loss even inside the

@@ -1,4 +1,4 @@
-"""Lean-model candidates (issue 16): latency, FLOPs and parameters of each, with and without the
+"""Lean-model candidates for a faster default: latency, FLOPs and parameters of each, with and without the
 PPM, beside today's tiny and the Monodepth2 ResNet-18 host, all in one interleaved run.
 
     python bench/bench_candidates.py [--threads 1] [--repeats 5] [--height 192 --width 640]

@@ -3,8 +3,8 @@
     python bench/bench_study.py [--levels 11] [--images 8] [--height 96 --width 320] [--repeats 3]
 
 The predictor is a small convnet (a stand-in for a depth network: the study's own work —
-attenuating, resizing, scoring — is what is measured against the model's). Issue 5 asks that a
-study of N levels cost about N evaluation passes, not more. Prints a table and writes
+attenuating, resizing, scoring — is what is measured against the model's). The aim: a study of N
+levels costs about N evaluation passes, not more. Prints a table and writes
 bench/results/study.json.
 """
 from __future__ import annotations

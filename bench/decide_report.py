@@ -1,4 +1,4 @@
-"""Report of the experiment that decides (issue 14): tables, verdicts and learning curves from
+"""Report of the experiment that decides: tables, verdicts and learning curves from
 the per-run records in bench/results/decide/ (written by `physdepth ablate --record`).
 
     python bench/decide_report.py [--data runs/decide] [--out BENCH_SECTION.md] [--splice BENCHMARKS.md]

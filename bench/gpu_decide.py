@@ -1,4 +1,4 @@
-"""Issue 14 item 8: the deciding experiment's main rows at 192x640 for 5000 steps on one GPU.
+"""The deciding experiment's main rows at 192x640 for 5000 steps on one GPU.
 
     python bench/gpu_decide.py --results $OUT            # CUDA: 4 rows at once on the card
     python bench/gpu_decide.py --smoke                    # CPU, 64x208, 3 steps: checks the script works

@@ -1,4 +1,4 @@
-"""μ fixed or learnable: the paired comparison that decides it (issue 14, item 1).
+"""μ fixed or learnable: the paired comparison that decides it.
 
 Detached, μ cannot move the depth: "PhysDepth (detached)" and "PhysDepth mu fixed (detached)"
 train the same depth network from the same start and seed, so their depth scores should agree

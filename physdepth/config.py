@@ -127,7 +127,7 @@ class DataConfig:
     train_samples: int = 4000                  # synthetic: samples per epoch
     val_samples: int = 64
     test_samples: int = 64
-    augment_attenuation: bool = False          # Model B of tab:blds_ablation
+    augment_attenuation: bool = False          # Model B of the paper's study ablation
     augment_max_beta: float = 0.05
     flip: bool = True                          # training: mirror half the samples left-right (K follows)
     # Synthetic data: rendered samples kept on disk and read back by later epochs and runs
@@ -163,7 +163,7 @@ class TrainConfig:
     max_nonfinite: int = 5                     # stop after this many non-finite losses in a row
     eval_max_depth: float = 80.0
     predictions_to_write: int = 4
-    # Convergence (issue "Training that converges"): the LR schedule, an EMA of the weights and
+    # Convergence: the LR schedule, an EMA of the weights and
     # which weights model.safetensors holds (physdepth.training.module.lr_factor, docs/interfaces.md).
     # The defaults keep the behaviour of earlier runs (constant LR, no EMA, the last step's
     # weights) until an experiment picks new ones from val numbers.
@@ -195,7 +195,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # where a ViT-tiny did not: tiny is a ResNet-18 pyramid. vit-tiny keeps the ViT path.
     "tiny": dict(encoder="resnet18", neck_dim=192, ppm_encoder="convnext_atto",
                  decoder_channels=[16, 24, 48, 64, 96]),
-    # The default (issue 16): 0.44x a Monodepth2 ResNet-18 at 192x640 B=1 on one CPU thread,
+    # The default, chosen for speed: 0.44x a Monodepth2 ResNet-18 at 192x640 B=1 on one CPU thread,
     # PPM share 20 % (bench/results/candidates.json), night accuracy judged against tiny's in
     # the speed table (bench/results/accuracy_latency.json).
     "lite": dict(encoder="mobilenetv4_conv_small", neck_dim=192, ppm_encoder="convnext_atto",

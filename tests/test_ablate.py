@@ -238,7 +238,7 @@ def test_ablate_command_two_rows_through_the_cli(ablated, capsys) -> None:
     assert sorted({r["row"] for r in results}) == sorted(ROWS_ARG.split(","))
     assert {r["seed"] for r in results} == {0, 1}                     # --seeds reached the runs
     assert sorted(p.name for p in (out / "runs").iterdir()) == [
-        "night-blds-model-b--augment-only-s0", "night-main-base-s0", "night-main-base-s1"]
+        "night-blds-model-b-augment-only-s0", "night-main-base-s0", "night-main-base-s1"]
     model_b = next(r for r in results if r["label"] != "base")
     assert f"{model_b['test']['abs_rel']:.3f}"[:4] in text
     with pytest.raises(SystemExit):                                  # argparse refuses a bad option

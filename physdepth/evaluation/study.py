@@ -1,4 +1,4 @@
-"""The attenuation-robustness study (paper Alg. ``alg:blds``, shared/SPEC.md §3) for any model.
+"""The attenuation-robustness study (the paper's Algorithm 1) for any model.
 
 For each test image I with ground truth D and each extinction coefficient β in an ascending list
 B: t = exp(−β·D), I' = I·t + A·(1 − t) with a dark airlight A; the model predicts on I'; the error
@@ -172,7 +172,7 @@ class StudyResult:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready result (physdepth.files.atomic.write_json_atomic stores it)."""
-        return {"algorithm": "attenuation robustness (paper Alg. alg:blds)",
+        return {"algorithm": "attenuation robustness (the paper's Algorithm 1)",
                 "betas": self.betas, "airlight": list(self.airlight),
                 "hole_depth": self.protocol.max_depth, "error": "abs_rel",
                 "protocol": self.protocol.to_dict(), "skipped_images": self.skipped_images,
@@ -213,7 +213,7 @@ def attenuation_study(models: Mapping[str, PredictFn], dataset: Any,
                       airlight: Any = DEFAULT_AIRLIGHT, protocol: Protocol | None = None,
                       batch_levels: bool = True, level_batch: int = 16,
                       max_images: int | None = None, progress: bool = True) -> StudyResult:
-    """Run Alg. ``alg:blds`` for every model on every image with ground truth.
+    """Run the study (the paper's Algorithm 1) for every model on every image with ground truth.
 
     The attenuated versions of one image are built once and shared by all models; with
     ``batch_levels`` they go through each model as one batch (split into chunks of at most
@@ -325,7 +325,7 @@ def format_study(result: StudyResult) -> str:
 
 
 def plot_study(result: StudyResult, path: Any, dpi: int = 150) -> Any:
-    """Draw AbsRel vs β, one curve per model, its score in the legend (paper Fig. ``fig:BLDS``);
+    """Draw AbsRel vs β, one curve per model, its score in the legend (as the paper's figure of the study draws it);
     written atomically to ``path``."""
     from matplotlib.figure import Figure  # no pyplot: no global backend state
 

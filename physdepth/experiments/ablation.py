@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -26,7 +27,7 @@ PHYSDEPTH = ["model.use_ppm=true", "loss.rca=1.0"]
 BASE = ["model.use_ppm=false", "loss.rca=0"]
 DETACHED = [*PHYSDEPTH, "loss.rca_detach_target=true"]
 ATTACHED = [*PHYSDEPTH, "loss.rca_detach_target=false"]
-# The default before issue 14: per-pixel μ and λ, f(R) from the wide head, d_ES detached.
+# The default before the experiment that decides: per-pixel μ and λ, f(R) from the wide head, d_ES detached.
 OLD_DEFAULT = [*DETACHED, "model.mu_mode=pixel", "model.lambda_mode=pixel", "model.fr_head=wide"]
 AUGMENT = ["data.augment_attenuation=true"]
 # Splits every row of the physics table is scored on: a night-trained model scored in fog
@@ -50,7 +51,7 @@ class Row:
         return f"{self.condition}:{self.table}:{self.label}"
 
 
-# Lean-model candidates (issue 16): tiny-preset ModelConfig overrides, judged on latency
+# Lean-model candidates (a faster default): tiny-preset ModelConfig overrides, judged on latency
 # (bench/bench_candidates.py) and on night accuracy here (the `speed` table, from scratch).
 _LEAN = dict(decoder_block="dw", ppm_resolution="half")
 # Names carry no commas: `--rows` takes a comma list of row keys.
@@ -72,7 +73,7 @@ def _rows() -> list[Row]:
     # Ordered by what the issue's claims rest on, so an interrupted run has the key rows first.
     r: list[Row] = []
     add = lambda table, label, ov, cond="night": r.append(Row(table, label, tuple(ov), cond))  # noqa: E731
-    # The experiment that decides (issue 14): from the pretrained start, scored on every
+    # The experiment that decides: from the pretrained start, scored on every
     # transfer split. Ordered by what the verdict rests on, so that a run cut short has it.
     # The Koschmieder inversion needs I0 = exp(gλ − 1) below the airlight (objects darker than
     # the fog): at λ = 1 (I0 = 1.48) almost no pixel inverts and the RCA mask is empty
@@ -112,7 +113,7 @@ def _rows() -> list[Row]:
     add("plugin", "ResNet-18 + plug-in (refine)", ["model.host=resnet18", "model.plugin_mode=refine", *PHYSDEPTH])
     for ch in ("G", "B", "RGB"):
         add("channel", f"PPM input {ch}", [*PHYSDEPTH, f"model.ppm_channels={ch}"])
-    # tab:abl_channel_RobotCar_Night_baseline: the base model alone, fed one channel set.
+    # The paper's channel-baseline table (RobotCar night): the base model alone, fed one channel set.
     for ch in ("R", "G", "B", "RG", "RB", "GB", "RGB"):
         add("base_channel", f"base fed {ch}", [*BASE, f"model.input_channels={ch}"])
     for form in ("linear", "quadratic"):
@@ -173,9 +174,9 @@ CORE = ("night:main:base", "night:main:+PPM", "night:main:+PPM+RCA (PhysDepth)",
         "night:plugin:ResNet-18 + plug-in (refine)")
 
 
-# The experiment that decides, split as issue 14 asks: core rows on >= 3 seeds, extended rows
-# on seed 0 first. Which RCA variant the core carries was chosen on val at seed 0 (issue 14:
-# "detached or not, whichever val at seed 0 prefers"): night val abs_rel 0.354 detached against
+# The experiment that decides, split in two: core rows on >= 3 seeds, extended rows
+# on seed 0 first. Which RCA variant the core carries was chosen on val at seed 0
+# (detached or not, whichever val at seed 0 prefers): night val abs_rel 0.354 detached against
 # 0.603 attached (bench/results/decide/*-s0.json), so the detached default is repeated and the
 # attached variant stays at seed 0. With the local f(R), a detached RCA term reaches no
 # parameter the depth depends on (tests/test_physical_prior.py): its depth gain is the PPM's.
@@ -216,9 +217,19 @@ def prepare_data(out: Path, condition: str, budget: Budget) -> Path:
     return root
 
 
+# Greek letters of row labels, spelled out in file names (which are ASCII only).
+_SPELLED = {"μ": "mu", "µ": "mu", "λ": "lambda", "Λ": "lambda", "β": "beta", "τ": "tau"}
+
+
+def ascii_name(text: str) -> str:
+    """``text`` as a file-name part: Greek letters spelled out, every run of other characters
+    than ASCII letters and digits one dash, no dash at either end, lower case."""
+    spelled = "".join(_SPELLED.get(c, c) for c in text)
+    return re.sub(r"[^A-Za-z0-9]+", "-", spelled).strip("-").lower()
+
+
 def _row_dir(out: Path, row: Row, seed: int) -> Path:
-    safe = "".join(c if c.isalnum() else "-" for c in f"{row.condition}-{row.table}-{row.label}")
-    return out / "runs" / f"{safe.strip('-').lower()}-s{seed}"
+    return out / "runs" / f"{ascii_name(f'{row.condition}-{row.table}-{row.label}')}-s{seed}"
 
 
 def _record_path(budget: Budget, run_dir: Path) -> Path | None:
@@ -447,17 +458,17 @@ class RunsFailed(RuntimeError):
 
 
 TABLE_TITLES = {
-    "physics": "The experiment that decides (issue 14): from the day-pretrained start unless marked scratch",
-    "base_channel": "Base model alone fed one channel set (tab:abl_channel_RobotCar_Night_baseline)",
-    "main": "Base vs +PPM vs +PPM+RCA (tab:OxforRobot-Night abl)",
-    "channel": "PPM input channel (tab:abl_channel); reference row: R = PhysDepth in the main table",
-    "attenuation": "Attenuation function (tab:attenuation function); reference: exponential = PhysDepth",
-    "fr": "f(R) vs R (tab:r and fr); reference: local f(R) = PhysDepth",
+    "physics": "The experiment that decides: from the day-pretrained start unless marked scratch",
+    "base_channel": "Base model alone fed one channel set (the paper's channel baseline, RobotCar night)",
+    "main": "Base vs +PPM vs +PPM+RCA (the paper's RobotCar night ablation)",
+    "channel": "PPM input channel (the paper's channel table); reference row: R = PhysDepth in the main table",
+    "attenuation": "Attenuation function (the paper's attenuation-function table); reference: exponential = PhysDepth",
+    "fr": "f(R) vs R (the paper's R-and-f(R) table); reference: local f(R) = PhysDepth",
     "mu_lambda": "mu and lambda each fixed / global / per-pixel; reference: global mu, lambda = PhysDepth",
     "g": "g values; reference: g = 1.3938 = PhysDepth",
-    "blds": "Cov of Model A / B / C (tab:blds_ablation): A = base, C = PhysDepth (main table)",
-    "plugin": "Plug-in on a Monodepth2-style ResNet-18 host (tab:plug-in)",
-    "speed": "Lean candidates (issue 16), PhysDepth from scratch; latency: bench/bench_candidates.py",
+    "blds": "Cov of Model A / B / C (the paper's study ablation): A = base, C = PhysDepth (main table)",
+    "plugin": "Plug-in on a Monodepth2-style ResNet-18 host (the paper's plug-in table)",
+    "speed": "Lean candidates for a faster default, PhysDepth from scratch; latency: bench/bench_candidates.py",
 }
 
 

@@ -1,4 +1,4 @@
-"""Weak velocity supervision (PackNet-SfM, supp. eq. lv): the predicted translation length
+"""Weak velocity supervision (PackNet-SfM, as the paper's supplement uses it): the predicted translation length
 should equal the distance travelled, which fixes the metric scale."""
 from __future__ import annotations
 

@@ -29,7 +29,7 @@ def build_model(cfg: Any, seed: int | None = None) -> nn.Module:
     part they have in common (physdepth.rng). None: torch's global RNG, in construction order.
     """
     if cfg.model.host:
-        from physdepth.models.plugin import build_plugged  # a host model with the PPM plugged in (SPEC §4)
+        from physdepth.models.plugin import build_plugged  # a host model with the PPM plugged in
         model = build_plugged(cfg, seed=seed)
     else:
         from physdepth.models.physdepth import PhysDepth

@@ -1,4 +1,4 @@
-"""Host depth models the Physical Prior Module plugs into (shared/SPEC.md §4).
+"""Host depth models the Physical Prior Module plugs into.
 
 ``Monodepth2ResNet18`` is the classic self-supervised baseline: a ResNet-18 pyramid encoder
 (timm ``resnet18``, ``features_only``: strides 2, 4, 8, 16, 32 with 64, 64, 128, 256, 512

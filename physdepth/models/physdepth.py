@@ -61,7 +61,7 @@ class PhysDepth(nn.Module):
             self.neck = UniDepthNeck(self.encoder.channels[-1], cfg.neck_dim)
         with seeded(seed, "attention"):
             self.attention = AttentionBlock(cfg.neck_dim, cfg.attention_heads)
-        # tab:abl_channel_RobotCar_Night_baseline feeds the base model single channels / pairs.
+        # The paper's channel-baseline table (RobotCar night) feeds the base model single channels / pairs.
         keep = torch.zeros(1, 3, 1, 1)
         keep[:, channel_indices(cfg.input_channels, "input_channels")] = 1.0
         self.register_buffer("input_mask", keep, persistent=False)

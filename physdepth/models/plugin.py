@@ -1,4 +1,4 @@
-"""Plug the Physical Prior Module and its losses into an existing depth model (SPEC.md §4).
+"""Plug the Physical Prior Module and its losses into an existing depth model.
 
 Two ways, both returning a model that the trainer and ``compute_losses`` treat exactly like
 ``PhysDepth`` (``model(image) -> DepthOutput`` with ``d_r``, ``f_r``, ``mu``, ``lam`` filled,

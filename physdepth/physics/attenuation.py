@@ -3,13 +3,13 @@ volumetric scattering of the attenuation study (``attenuate``).
 
 Forward models, all in terms of the optical depth τ = (μ/μ_ref)·d and I0 = exp(gλ − 1):
 
-* ``exp``       (Beer–Lambert, the paper's eq. rca loss r and c)  I = I0·exp(−μ·d)
-* ``linear``    (supp. eq. linear, I0 rescaled by b, see below)      I = I0·b / (a·τ + b)
-* ``quadratic`` (supp. eq. quadratic)                              I = I0 / (a·τ² + b·τ + c)
+* ``exp``       (Beer–Lambert, the paper's RCA loss)               I = I0·exp(−μ·d)
+* ``linear``    (the paper's supplement, I0 rescaled by b)         I = I0·b / (a·τ + b)
+* ``quadratic`` (the paper's supplement)                           I = I0 / (a·τ² + b·τ + c)
 * ``koschmieder`` (beyond the paper: fog adds airlight A)          I = I0·t + A·(1 − t), t = exp(−μ·d)
 
 The Koschmieder form is Beer–Lambert plus the light that the air itself scatters towards the
-camera (Koschmieder 1924; the model of the study, SPEC §3). A is estimated per image in the
+camera (Koschmieder 1924; the model the attenuation study perturbs images with). A is estimated per image in the
 space of f(R): f(R)'s mean at the brightest dark-channel pixels; on a night frame it is the
 paper's fixed 0.1, as the brightest pixels there are lamps (physdepth.physics.dark_channel.rca_airlight).
 Where f(R) lies on the far side of A from I0 no distance explains it, and d_R goes to the clamp
@@ -43,8 +43,8 @@ from physdepth.errors import UserError
 FORMS = ("exp", "linear", "quadratic", "koschmieder")
 G_DEFAULT = 1.3938
 MU_REF = 0.05                      # m⁻¹; μ at which the paper's a, b, c apply
-LINEAR_AB = (0.0095, 0.05)         # supp. eq. linear
-QUADRATIC_ABC = (0.0095, 0.05, 1.0)  # supp. eq. quadratic
+LINEAR_AB = (0.0095, 0.05)         # the supplement's linear form
+QUADRATIC_ABC = (0.0095, 0.05, 1.0)  # the supplement's quadratic form
 FR_EPS = 1e-3                      # f(R) floor = the PPM's clamp (models/ppm.py F_EPS)
 MU_EPS = 1e-6
 DEPTH_FLOOR = 1e-3                 # d_R lower clamp, metres
@@ -59,7 +59,7 @@ def _check_form(form: str) -> str:
 
 
 def _log_i0(lam: torch.Tensor | float, g: float) -> torch.Tensor | float:
-    """ln I0 = gλ − 1 (the paper's spherical-Gaussian model of I0, eq. sg)."""
+    """ln I0 = gλ − 1 (the paper's spherical-Gaussian model of I0)."""
     return g * lam - 1.0
 
 
@@ -104,7 +104,7 @@ def rca_depth(f_r: torch.Tensor, mu: torch.Tensor | float, lam: torch.Tensor | f
               mu_ref: float = MU_REF, airlight: torch.Tensor | float | None = None) -> torch.Tensor:
     """Invert the attenuation model: the depth d_R at which radiance f(R) is observed.
 
-    ``exp``: d_R = −ln f(R)/μ + (gλ − 1)/μ (eq. rca loss r and c).
+    ``exp``: d_R = −ln f(R)/μ + (gλ − 1)/μ (the paper's RCA loss).
     ``linear``/``quadratic``: solve for τ with Q = I0/f(R), then d = τ·μ_ref/μ (positive root for
     the quadratic, in the form 2(Q − c)/(b + √(b² + 4a(Q − c))) that has no cancellation and a
     denominator ≥ b).
@@ -154,7 +154,7 @@ def rca_depth(f_r: torch.Tensor, mu: torch.Tensor | float, lam: torch.Tensor | f
 # --------------------------------------------------------------------------- scattering
 def fill_holes(depth: torch.Tensor, max_depth: float) -> torch.Tensor:
     """Depth with holes (≤ 0 or non-finite: no ground truth) set to ``max_depth`` — holes are
-    sky or beyond the sensor's range, i.e. far (SPEC §3 decision)."""
+    sky or beyond the sensor's range, i.e. far."""
     return torch.where(torch.isfinite(depth) & (depth > 0), depth,
                        torch.full_like(depth, float(max_depth)))
 

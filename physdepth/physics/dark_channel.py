@@ -19,7 +19,7 @@ import torch.nn.functional as F
 DCP_OMEGA = 0.95        # keep a little haze (He et al.): depth stays finite at the brightest pixel
 DCP_T_MIN = 0.05        # transmission floor: d̂ ≤ −ln(0.05) ≈ 3 / β̂
 AIRLIGHT_TOP = 0.001    # share of brightest dark-channel pixels that vote for A
-NIGHT_AIRLIGHT = 0.1    # the paper's study airlight (SPEC §3), RCA's A on a night frame
+NIGHT_AIRLIGHT = 0.1    # the paper's study airlight (a dark A: night), RCA's A on a night frame
 # A frame whose mean brightness (mean of R, G, B over the image) is below this is a night frame.
 # Measured on the synthetic world (64×128, 6 frames each): night 0.27–0.31, day 0.35–0.43,
 # night-fog 0.34–0.37, rain 0.49–0.54, fog 0.59–0.63; real night frames (RobotCar) are darker.

@@ -150,7 +150,7 @@ class PhysDepthModule(L.LightningModule):
                                 int(self.global_rank), device=device)
 
     def _network_input(self, batch: dict) -> torch.Tensor:
-        """Model B of tab:blds_ablation: the depth network sees the target frame through
+        """Model B of the paper's study ablation (Models A / B / C): the depth network sees the target frame through
         thickened air (beta ~ U[0, max]); the photometric loss still compares clean frames."""
         image = batch["image"]
         if not self.cfg.data.augment_attenuation:

@@ -1,4 +1,4 @@
-"""The generic folder format (shared/SPEC.md §5): reader and writer.
+"""The generic folder format (docs/datasets.md): reader and writer.
 
     ROOT/calib.json                 {"fx":…, "fy":…, "cx":…, "cy":…}  pixels, for the stored size
     ROOT/<split>.txt                lines "<sequence> <frame>"
