@@ -40,7 +40,7 @@ def against_reference(scores: dict[int, float], ref: dict[int, float]) -> dict[s
     the paired interval does not lie wholly above 0; "worse" when either fails (same-seed runs
     share their scenes, so a paired interval above 0 is a consistent loss even inside the
     spread); "better" when the paired interval lies wholly below 0."""
-    from physdepth.experiments.physics_report import mean_ci
+    from physdepth.experiments.seeds import mean_ci
     seeds = sorted(set(scores) & set(ref))
     if len(seeds) < 2 or len(ref) < 2:
         return {"paired_seeds": seeds, "delta": None, "delta_ci95": None, "verdict": "too few seeds"}

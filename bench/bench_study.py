@@ -10,13 +10,13 @@ bench/results/study.json.
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
 import torch
 from torch import nn
 
+from physdepth.training.reproducibility import cpu_model
 from physdepth.evaluation import Protocol, evaluate
 from physdepth.files.atomic import write_json_atomic
 from physdepth.evaluation.study import attenuation_study
@@ -110,7 +110,7 @@ def main() -> None:
     write_json_atomic(args.out, {
         "benchmark": "attenuation study cost vs N evaluation passes",
         "config": vars(args), "torch": torch.__version__,
-        "machine": platform.processor() or platform.machine(),
+        "machine": cpu_model(),
         "seconds_median": med, "seconds_all": runs,
         "n_eval_passes_seconds": n_evals,
         "ratio_batched_vs_n_passes": med["study batched"] / n_evals,

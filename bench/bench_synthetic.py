@@ -10,12 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
 import torch
 
+from physdepth.training.reproducibility import cpu_model
 from physdepth.data.synth.dataset import CONDITION_NAMES, SyntheticDataset
 
 
@@ -53,7 +53,7 @@ def main() -> None:
                   f"{r['frames_per_s_per_core']:>9.1f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"machine": platform.processor() or platform.machine(),
+    out.write_text(json.dumps({"machine": cpu_model(),
                                "cpu_count": os.cpu_count(), "results": rows}, indent=1))
     print(f"wrote {out}")
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -37,6 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import write_results  # noqa: E402  (also puts the checkout on sys.path)
+
+from physdepth.experiments.seeds import mean_std  # noqa: E402
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 # What --quick trains: the same command at a budget of seconds (checks the script, not the model).
@@ -109,8 +110,8 @@ def run_seed(seed: int, run_dir: Path, threads: int, quick: bool) -> dict[str, A
 
 def _mean_std(values: list[float]) -> dict[str, float | None]:
     """Mean and sample std (ddof = 1; None for one value)."""
-    return {"mean": statistics.fmean(values),
-            "std": statistics.stdev(values) if len(values) > 1 else None, "n": len(values)}
+    mean, std = mean_std(values)
+    return {"mean": mean, "std": std, "n": len(values)}
 
 
 def summarise(per_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:

@@ -13,6 +13,8 @@ from typing import Any, get_type_hints
 
 import yaml
 
+from physdepth.constants import MAX_DEPTH, RCA_G
+
 
 class ConfigError(ValueError):
     """A configuration value or file is wrong (the message names it)."""
@@ -85,7 +87,7 @@ class ModelConfig:
     host: str = ""                             # "" = PhysDepth's own base; "resnet18" = Monodepth2-style host
     plugin_mode: str = "fusion"                # with a host and use_ppm: fusion | refine (physdepth.models.plugin)
     min_depth: float = 0.1                     # depth = 1/(alpha*sigmoid + beta)
-    max_depth: float = 80.0
+    max_depth: float = MAX_DEPTH
     init_depth: float | None = 10.0            # untrained depth (m); None: sigmoid(0) ~ 2*min_depth
 
 
@@ -104,7 +106,7 @@ class LossConfig:
     # (Monodepth2 lets their border-padded values compete: False keeps that behaviour).
     mask_out_of_view: bool = False
     rca_form: str = "exp"                      # exp | linear | quadratic
-    g: float = 1.3938
+    g: float = RCA_G
     rca_detach_target: bool = True
     # From this training step on, RCA's gradient also reaches the depth (d_ES attached), at
     # weight rca_attach_weight (None: loss.rca). -1: never (rca_detach_target alone decides).
@@ -161,7 +163,7 @@ class TrainConfig:
     strategy: str = "auto"
     num_nodes: int = 1
     max_nonfinite: int = 5                     # stop after this many non-finite losses in a row
-    eval_max_depth: float = 80.0
+    eval_max_depth: float = MAX_DEPTH
     predictions_to_write: int = 4
     # Convergence: the LR schedule, an EMA of the weights and
     # which weights model.safetensors holds (physdepth.training.module.lr_factor, docs/interfaces.md).

@@ -9,8 +9,10 @@ All functions work on batched tensors of any batch size; the pixel grid is cache
 """
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
@@ -147,3 +149,10 @@ def warp(source: torch.Tensor, depth: torch.Tensor, T_target_to_source: torch.Te
         warped = F.grid_sample(source.to(dtype), grid, mode="bilinear", padding_mode="border",
                                align_corners=True)
     return warped.to(source.dtype), valid.reshape(batch, 1, height, width)
+
+
+def intrinsics_from_fov(width: int, height: int, fov_degrees: float) -> np.ndarray:
+    """Pinhole intrinsics K (3, 3) float32 of a ``width`` x ``height`` image whose horizontal
+    field of view is ``fov_degrees``: square pixels, the principal point at the centre."""
+    f = (width / 2) / math.tan(math.radians(fov_degrees) / 2)
+    return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=np.float32)

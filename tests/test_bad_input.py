@@ -379,7 +379,7 @@ def _other_preset(ctx: Ctx, p: Path) -> None:
     from safetensors import safe_open
     from safetensors.torch import save_file
 
-    from physdepth.models.checkpoint import CONFIG_KEY
+    from physdepth.constants import CONFIG_KEY
     src = ctx.run / "model.safetensors"
     with safe_open(str(src), framework="pt") as f:
         meta = dict(f.metadata())

@@ -34,7 +34,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from physdepth.models import checkpoint as ckpt_mod
-from physdepth.models.checkpoint import CONFIG_KEY
+from physdepth.constants import CONFIG_KEY
 from physdepth.files.safetensors import read_safetensors_header
 from physdepth.config import Config, ConfigError, apply_overrides, load_config
 from physdepth.data import registry

@@ -22,8 +22,9 @@ import torch
 from safetensors.torch import save_file
 
 from physdepth.models import checkpoint as ckpt_mod
-from physdepth.models.checkpoint import (CONFIG_KEY, MAX_CKPT_RATIO, check_resume_checkpoint,
-                                         load_model, save_weights)
+from physdepth.models.checkpoint import (MAX_CKPT_RATIO, check_resume_checkpoint, load_model,
+                                         save_weights)
+from physdepth.constants import CONFIG_KEY
 from physdepth.files.safetensors import read_safetensors_header
 from physdepth.cli import main
 from physdepth.config import (MAX_IMAGE_SIDE, MAX_YAML_NODES, Config, ConfigError, apply_overrides,

@@ -5,7 +5,8 @@ import math
 
 import pytest
 
-from physdepth.experiments.physics_report import format_physics_report, mean_ci, plot_curves, verdict
+from physdepth.experiments.physics_report import format_physics_report, plot_curves, verdict
+from physdepth.experiments.seeds import mean_ci
 
 
 def _run(label: str, seed: int, cond: str, test: float, d_r: float | None = None) -> dict:

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
 
 KINDS = ("synth", "folder", "kitti", "robotcar", "nuscenes")
@@ -123,7 +124,7 @@ def default_protocol(spec: str) -> dict[str, Any]:
     """The evaluation protocol the field uses for this dataset (caps, crop, median scaling)."""
     parsed = parse_spec(spec)
     if parsed.kind in ("synth", "folder"):
-        proto: dict[str, Any] = dict(min_depth=1e-3, max_depth=80.0, crop=None, median_scaling=True)
+        proto: dict[str, Any] = dict(min_depth=1e-3, max_depth=MAX_DEPTH, crop=None, median_scaling=True)
     else:
         proto = dict(getattr(_reader(parsed.kind), "EVAL_PROTOCOL", {}))
     # A depth cap chosen in the spec (e.g. robotcar:DIR,max_depth=40) is the evaluation cap too.

@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from physdepth.constants import MAX_DEPTH
+from physdepth.geometry import intrinsics_from_fov
 from physdepth.errors import DataError, UserError
 
 log = logging.getLogger(__name__)
@@ -301,8 +303,7 @@ def analyse(source: Source, models: list[DemoModel], out_dir: str | os.PathLike,
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     h, w = source.rgb.shape[:2]
-    f = (w / 2) / math.tan(math.radians(fov) / 2)
-    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]], dtype=np.float32)
+    K = intrinsics_from_fov(w, h, fov)
     images = torch.from_numpy(source.rgb).permute(2, 0, 1)[None].float() / 255.0
     stem = _slug(Path(source.name.split(" ", 1)[-1]).stem)
     results = []
@@ -396,7 +397,7 @@ def fog_lab(source: Source, beta: float, airlight, models: list[DemoModel],
         pred = m.predictor(images)[0, 0].numpy()
         target = source.depth if source.has_gt else (
             depth_for_fog if m is models[0] else m.predictor.predict(source.rgb))
-        met = depth_metrics(pred, target, min_depth=1e-3, max_depth=80.0, median_scaling=True)
+        met = depth_metrics(pred, target, min_depth=1e-3, max_depth=MAX_DEPTH, median_scaling=True)
         err = None if met is None else float(met["abs_rel"])
         errors[m.label] = err
         if err is not None:

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
 from physdepth.evaluation.metrics import CROPS, METRIC_NAMES, depth_metrics_many
 
@@ -27,7 +28,7 @@ class Protocol:
     """How depth is scored; printed beside every table and stored in every JSON result."""
 
     min_depth: float = 1e-3
-    max_depth: float = 80.0
+    max_depth: float = MAX_DEPTH
     median_scaling: bool = True
     crop: str | None = None
     split: str = "test"

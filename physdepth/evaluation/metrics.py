@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
 
 METRIC_NAMES: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -104,7 +105,7 @@ def _check_range(min_depth: float, max_depth: float) -> None:
         raise UserError(f"depth range: need 0 < min_depth < max_depth, got {min_depth} and {max_depth}")
 
 
-def depth_metrics_many(preds: Any, gt: Any, min_depth: float = 1e-3, max_depth: float = 80.0,
+def depth_metrics_many(preds: Any, gt: Any, min_depth: float = 1e-3, max_depth: float = MAX_DEPTH,
                        median_scaling: bool = True, crop: str | None = None) -> list[dict] | None:
     """Metrics of several predictions (N, H, W) or (N, 1, H, W) of the SAME ground truth.
 
@@ -130,7 +131,7 @@ def depth_metrics_many(preds: Any, gt: Any, min_depth: float = 1e-3, max_depth: 
             for i in range(p.shape[0])]
 
 
-def depth_metrics(pred: Any, gt: Any, min_depth: float = 1e-3, max_depth: float = 80.0,
+def depth_metrics(pred: Any, gt: Any, min_depth: float = 1e-3, max_depth: float = MAX_DEPTH,
                   median_scaling: bool = True, crop: str | None = None) -> dict | None:
     """Eigen metrics of one predicted depth map against its ground truth (Monodepth2 protocol).
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from physdepth.errors import UserError
+from physdepth.experiments.seeds import mean_std
 from physdepth.training.reproducibility import git_state
 
 PHYSDEPTH = ["model.use_ppm=true", "loss.rca=1.0"]
@@ -477,13 +478,13 @@ TABLE_REFERENCE = {"main": "base", "plugin": "ResNet-18 host alone", "physics": 
 
 
 def _stat(values: list[float]) -> str:
-    import numpy as np
     values = [v for v in values if v is not None]
     if not values:
         return "–"
     if len(values) == 1:
         return f"{values[0]:.4f}"
-    return f"{np.mean(values):.4f} ± {np.std(values, ddof=1):.4f}"
+    mean, std = mean_std(values)
+    return f"{mean:.4f} ± {std:.4f}"
 
 
 def _collapsed(result: dict, constant_abs_rel: float | None) -> bool:

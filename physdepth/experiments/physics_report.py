@@ -9,27 +9,13 @@ figure.
 from __future__ import annotations
 
 import json
-import math
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
 
 from physdepth.errors import UserError
+from physdepth.experiments.seeds import mean_ci
 
 # Two-sided 95 % Student-t quantiles by degrees of freedom (n − 1).
-_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
-
-
-def mean_ci(values: list[float]) -> tuple[float, float | None]:
-    """Mean and the half-width of its 95 % t-interval (sample std, ddof = 1); None for n < 2."""
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return mean, None
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    return mean, _T95.get(n - 1, 1.96) * sd / math.sqrt(n)
-
-
 def load_records(folder: str | Path) -> list[dict]:
     """The run records (``*.json``) of ``folder``, sorted by name. A record without a ``code``
     field is refused (one-line UserError naming the file): with no recorded code version two such

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from physdepth.config import Config
+from physdepth.constants import STRIDE
 from physdepth.errors import UserError
 from physdepth.export.quantize import QUANT_MODES, QuantizeReport, quantize_onnx
 from physdepth.runtime.onnxruntime import (INPUT_NAME, META_CONFIG, META_DYNAMIC, META_METRIC, META_NAME,
@@ -29,7 +30,6 @@ from physdepth.runtime.onnxruntime import (INPUT_NAME, META_CONFIG, META_DYNAMIC
 
 log = logging.getLogger(__name__)
 
-STRIDE = 32                 # the network's bottleneck stride (physdepth.models.physdepth.STRIDE)
 MAX_REL_ERROR = 1e-3        # parity bound between ONNX Runtime and PyTorch depth
 
 

@@ -11,6 +11,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.config import LossConfig
 from physdepth.errors import UserError
 from physdepth.geometry import pose_vec_to_matrix, warp
@@ -51,7 +52,7 @@ def _check_batch(batch: dict, sources: torch.Tensor | None) -> tuple[int, int, i
 def photometric_term(image: torch.Tensor, sources: torch.Tensor, K: torch.Tensor,
                      disparities: list[torch.Tensor], axisangle: torch.Tensor,
                      translation: torch.Tensor, cfg: LossConfig,
-                     min_depth: float = 0.1, max_depth: float = 80.0,
+                     min_depth: float = 0.1, max_depth: float = MAX_DEPTH,
                      noise_generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
     """Photometric loss averaged over scales, each scale's disparity upsampled to full size.
 
@@ -118,7 +119,7 @@ def loss_config_at(cfg: LossConfig, step: int) -> LossConfig:
 
 def compute_losses(batch: dict, output: Any, axisangle: torch.Tensor | None,
                    translation: torch.Tensor | None, cfg: LossConfig,
-                   min_depth: float = 0.1, max_depth: float = 80.0,
+                   min_depth: float = 0.1, max_depth: float = MAX_DEPTH,
                    noise_generator: torch.Generator | None = None) -> dict[str, Any]:
     """Weighted sum of the PhysDepth losses for one batch.
 

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import torch
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
 from physdepth.physics.attenuation import DEPTH_FLOOR, FR_EPS
 
 
 def rca_loss(d_r: torch.Tensor, d_es: torch.Tensor, valid: torch.Tensor | None = None,
-             max_depth: float = 80.0, detach_target: bool = True, normalise: bool = True) -> torch.Tensor:
+             max_depth: float = MAX_DEPTH, detach_target: bool = True, normalise: bool = True) -> torch.Tensor:
     """L2 between the RCA depth d_R and the decoder depth d_ES over valid pixels.
 
     Args:
@@ -34,7 +35,7 @@ def rca_loss(d_r: torch.Tensor, d_es: torch.Tensor, valid: torch.Tensor | None =
     return (sq * weight).sum() / weight.sum().clamp(min=1.0)
 
 
-def rca_valid(d_r: torch.Tensor, f_r: torch.Tensor | None, max_depth: float = 80.0) -> torch.Tensor:
+def rca_valid(d_r: torch.Tensor, f_r: torch.Tensor | None, max_depth: float = MAX_DEPTH) -> torch.Tensor:
     """Pixels where the RCA term can teach anything: f(R) off its clamp (not black, not
     saturated) and d_R strictly inside (DEPTH_FLOOR, max_depth). On either clamp the gradient is
     zero, so such pixels would only dilute the mean."""

@@ -33,8 +33,8 @@ def build_model(cfg: Any, seed: int | None = None) -> nn.Module:
         model = build_plugged(cfg, seed=seed)
     else:
         from physdepth.models.physdepth import PhysDepth
-        model = PhysDepth(cfg.model, rca_outputs=cfg.loss.rca > 0, seed=seed)
-        model.rca_form, model.rca_g = cfg.loss.rca_form, cfg.loss.g
+        model = PhysDepth(cfg.model, rca_outputs=cfg.loss.rca > 0, seed=seed,
+                          rca_form=cfg.loss.rca_form, rca_g=cfg.loss.g)
     weight = cfg.loss.rca_attach_weight
     if weight is not None and not (isinstance(weight, (int, float)) and 0 <= weight < float("inf")):
         raise UserError(f"loss.rca_attach_weight={weight!r}: must be a number >= 0 (or null: loss.rca)")

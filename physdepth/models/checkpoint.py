@@ -20,11 +20,11 @@ from typing import Any
 import torch
 
 from physdepth.config import Config, ConfigError, config_from_dict, excerpt
+from physdepth.constants import CONFIG_KEY
 from physdepth.errors import DataError, UserError
 from physdepth.files.safe_pickle import check_zip_member
 from physdepth.files.safetensors import MAX_WEIGHTS_BYTES, read_safetensors_header, write_safetensors
 
-CONFIG_KEY = "physdepth_config"
 
 # Caps on what a Lightning checkpoint may declare (those of a .safetensors file: files.safetensors).
 # MAX_WEIGHTS_BYTES + Adam's two moments, the EMA's copy (train.ema_decay) and the best weights (train.select=best)

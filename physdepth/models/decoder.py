@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
 from physdepth.rng import init_seeding, sub_seeded
 
@@ -27,7 +28,7 @@ def depth_range_constants(min_depth: float, max_depth: float) -> tuple[float, fl
 
 
 def logits_to_depth(x: torch.Tensor, min_depth: float = 0.1,
-                    max_depth: float = 80.0) -> tuple[torch.Tensor, torch.Tensor]:
+                    max_depth: float = MAX_DEPTH) -> tuple[torch.Tensor, torch.Tensor]:
     """Map raw decoder outputs to (depth, disparity) with disparity = alpha*sigmoid(x) + beta."""
     alpha, beta = depth_range_constants(min_depth, max_depth)
     disp = alpha * torch.sigmoid(x) + beta
@@ -141,7 +142,7 @@ class DepthDecoder(nn.Module):
     def __init__(self, in_channels: int, skip_channels: dict[int, int],
                  extra_channels: dict[int, int] | None = None,
                  channels: list[int] | tuple[int, ...] = (16, 32, 64, 128, 256),
-                 num_scales: int = 4, min_depth: float = 0.1, max_depth: float = 80.0,
+                 num_scales: int = 4, min_depth: float = 0.1, max_depth: float = MAX_DEPTH,
                  block: str = "conv") -> None:
         super().__init__()
         if block not in DECODER_BLOCKS:

@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
 from physdepth.models.decoder import depth_range_constants, logits_to_depth
 from physdepth.models.encoders import create_timm, crop_to, pad_to_multiple
@@ -89,7 +90,7 @@ class Monodepth2Decoder(nn.Module):
     def __init__(self, enc_channels: tuple[int, ...] = RESNET18_CHANNELS,
                  extra_channels: dict[int, int] | None = None,
                  channels: tuple[int, ...] = MONODEPTH2_DECODER, num_scales: int = 4,
-                 min_depth: float = 0.1, max_depth: float = 80.0) -> None:
+                 min_depth: float = 0.1, max_depth: float = MAX_DEPTH) -> None:
         super().__init__()
         if len(enc_channels) != 5 or len(channels) != 5:
             raise UserError(f"Monodepth2 decoder: need 5 encoder and 5 decoder widths, got "
@@ -184,7 +185,7 @@ class Monodepth2ResNet18(nn.Module):
 
     extra_skip_strides: tuple[int, ...] = RESNET_STRIDES
 
-    def __init__(self, min_depth: float = 0.1, max_depth: float = 80.0, num_scales: int = 4,
+    def __init__(self, min_depth: float = 0.1, max_depth: float = MAX_DEPTH, num_scales: int = 4,
                  pretrained_weights: str | None = None,
                  extra_channels: dict[int, int] | None = None) -> None:
         super().__init__()
@@ -236,7 +237,7 @@ class Monodepth2ResNet18(nn.Module):
 HOSTS = {"resnet18": Monodepth2ResNet18}
 
 
-def build_host(name: str, min_depth: float = 0.1, max_depth: float = 80.0, num_scales: int = 4,
+def build_host(name: str, min_depth: float = 0.1, max_depth: float = MAX_DEPTH, num_scales: int = 4,
                weights: str | None = None) -> nn.Module:
     """A shipped host model by name (``resnet18``); unknown names -> UserError."""
     if name not in HOSTS:

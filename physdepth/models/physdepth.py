@@ -7,6 +7,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from physdepth.constants import RCA_G, STRIDE
 from physdepth.config import DEFAULT_PRESET, PRESETS, ModelConfig
 from physdepth.errors import UserError
 from physdepth.models.decoder import AttentionBlock, DepthDecoder, init_depth_head
@@ -17,7 +18,6 @@ from physdepth.models.pose import PoseNet
 from physdepth.models.ppm import PhysicalPriorModule, channel_indices
 from physdepth.rng import seeded
 
-STRIDE = 32      # the bottleneck stride; inputs are padded to a multiple of it
 
 
 class PhysDepth(nn.Module):
@@ -32,9 +32,9 @@ class PhysDepth(nn.Module):
     Inputs whose H or W is not a multiple of 32 are padded (replicate, bottom / right) inside
     ``forward`` and all outputs are cropped back to the input size (scale i to ceil(size/2^i)).
 
-    ``rca_form`` and ``rca_g`` (attributes, default "exp" and 1.3938) choose how ``d_r`` is
-    computed from f(R), mu, lam; :func:`physdepth.models.build.build_model` sets them from the loss
-    config. ``rca_outputs=False`` (a run without the RCA term) builds the PPM's features only.
+    ``rca_form`` and ``rca_g`` (default "exp" and constants.RCA_G) choose how ``d_r`` is
+    computed from f(R), mu, lam; :func:`physdepth.models.build.build_model` passes the loss
+    config's ``rca_form`` and ``g``. ``rca_outputs=False`` (a run without the RCA term) builds the PPM's features only.
 
     ``seed`` (training passes ``train.seed``): each submodule (encoder, neck, attention, ppm,
     decoder, pose_net) draws its initial weights from its own stream keyed by (seed, name)
@@ -47,7 +47,7 @@ class PhysDepth(nn.Module):
     """
 
     def __init__(self, cfg: ModelConfig | None = None, rca_outputs: bool = True,
-                 seed: int | None = None) -> None:
+                 seed: int | None = None, rca_form: str = "exp", rca_g: float = RCA_G) -> None:
         super().__init__()
         cfg = cfg if cfg is not None else ModelConfig()
         self.cfg = cfg
@@ -79,8 +79,7 @@ class PhysDepth(nn.Module):
         with seeded(seed, "pose_net"):
             self.pose_net = PoseNet(cfg.pose_channels, cfg.pose_variant, cfg.pose_translation_scale,
                                     cfg.pose_init_forward)
-        self.rca_form: str = getattr(cfg, "rca_form", "exp")
-        self.rca_g: float = getattr(cfg, "rca_g", 1.3938)
+        self.rca_form, self.rca_g = rca_form, rca_g
 
     def forward(self, image: torch.Tensor) -> DepthOutput:
         """image (B,3,H,W) RGB in [0,1], any H, W >= 1 -> DepthOutput (see its docstring)."""

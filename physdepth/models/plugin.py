@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from physdepth.constants import MAX_DEPTH, RCA_G, STRIDE
 from physdepth.errors import UserError
 from physdepth.models.decoder import init_depth_head
 from physdepth.models.encoders import crop_to, pad_to_multiple
@@ -32,7 +33,6 @@ from physdepth.models.output import DepthOutput, attach_physics
 from physdepth.models.pose import PoseNet
 from physdepth.models.ppm import PhysicalPriorModule
 
-STRIDE = 32          # images are padded to a multiple of this before host encoder and PPM
 MODES = ("fusion", "refine")
 
 
@@ -72,7 +72,7 @@ def _check_image(image: torch.Tensor) -> None:
 
 def _depth_range(host: Any, min_depth: float | None, max_depth: float | None) -> tuple[float, float]:
     lo = min_depth if min_depth is not None else float(getattr(host, "min_depth", 0.1))
-    hi = max_depth if max_depth is not None else float(getattr(host, "max_depth", 80.0))
+    hi = max_depth if max_depth is not None else float(getattr(host, "max_depth", MAX_DEPTH))
     if not 0 < lo < hi:
         raise UserError(f"plug-in depth range: need 0 < min_depth < max_depth, got {lo}, {hi}")
     return lo, hi
@@ -122,13 +122,13 @@ class _PhysicalOutputs(nn.Module):
     """Shared part of both plug-ins: PPM + pose net, the RCA depth and the pose call."""
 
     def __init__(self, ppm: PhysicalPriorModule | None, pose_net: nn.Module | None,
-                 min_depth: float, max_depth: float) -> None:
+                 min_depth: float, max_depth: float, rca_form: str = "exp", rca_g: float = RCA_G) -> None:
         super().__init__()
         self.ppm = ppm if ppm is not None else PhysicalPriorModule()
         self.pose_net = pose_net if pose_net is not None else PoseNet()
         self.min_depth, self.max_depth = min_depth, max_depth
         self.rca_form: str = "exp"
-        self.rca_g: float = 1.3938
+        self.rca_g: float = RCA_G
 
     def _fill_ppm(self, out: DepthOutput, ppm: Any, image: torch.Tensor) -> DepthOutput:
         return attach_physics(out, ppm, image, self.ppm.index, self.rca_form, self.rca_g,
@@ -155,12 +155,13 @@ class FusionPlugin(_PhysicalOutputs):
 
     def __init__(self, host: nn.Module, ppm: PhysicalPriorModule | None = None,
                  pose_net: nn.Module | None = None, extra_channels: dict[int, int] | None = None,
-                 min_depth: float | None = None, max_depth: float | None = None) -> None:
+                 min_depth: float | None = None, max_depth: float | None = None,
+                 rca_form: str = "exp", rca_g: float = RCA_G) -> None:
         if not isinstance(host, nn.Module) or not isinstance(host, FusionHost):
             raise UserError(f"FusionPlugin: host {type(host).__name__} must be an nn.Module with "
                             "encode(), decode(features, extra) and extra_skip_strides "
                             "(physdepth.models.plugin.FusionHost); use RefinePlugin for a black box")
-        super().__init__(ppm, pose_net, *_depth_range(host, min_depth, max_depth))
+        super().__init__(ppm, pose_net, *_depth_range(host, min_depth, max_depth), rca_form, rca_g)
         self.host = host
         self.extra_channels = self._announce(extra_channels)
 
@@ -253,13 +254,14 @@ class RefinePlugin(_PhysicalOutputs):
     def __init__(self, host: Callable[[torch.Tensor], Any] | nn.Module,
                  ppm: PhysicalPriorModule | None = None, pose_net: nn.Module | None = None,
                  train_host: bool = True, min_depth: float | None = None,
-                 max_depth: float | None = None, num_scales: int = 4, width: int = 32) -> None:
+                 max_depth: float | None = None, num_scales: int = 4, width: int = 32,
+                 rca_form: str = "exp", rca_g: float = RCA_G) -> None:
         if not callable(host):
             raise UserError(f"RefinePlugin: host must be a callable image -> depth, got "
                             f"{type(host).__name__}")
         if not 1 <= num_scales <= 5:
             raise UserError(f"num_scales={num_scales}: must be 1..5")
-        super().__init__(ppm, pose_net, *_depth_range(host, min_depth, max_depth))
+        super().__init__(ppm, pose_net, *_depth_range(host, min_depth, max_depth), rca_form, rca_g)
         self.num_scales = num_scales
         self.host_trainable = bool(train_host) and isinstance(host, nn.Module)
         if isinstance(host, nn.Module):
@@ -330,7 +332,7 @@ class HostModel(nn.Module):
         self.num_scales = num_scales
         self.min_depth, self.max_depth = _depth_range(host, None, None)
         self.rca_form: str = "exp"
-        self.rca_g: float = 1.3938
+        self.rca_g: float = RCA_G
 
     def forward(self, image: torch.Tensor) -> DepthOutput:
         """image (B,3,H,W) RGB in [0,1] -> DepthOutput of the host."""
@@ -384,8 +386,9 @@ def build_plugged(cfg: Any, seed: int | None = None) -> nn.Module:
         ppm = PhysicalPriorModule.from_config(m, rca_outputs=cfg.loss.rca > 0)
     with seeded(seed, "plugin"):
         if m.plugin_mode == "fusion":
-            model: _PhysicalOutputs = FusionPlugin(host, ppm, pose_net)
+            model: _PhysicalOutputs = FusionPlugin(host, ppm, pose_net, rca_form=cfg.loss.rca_form,
+                                                   rca_g=cfg.loss.g)
         else:
-            model = RefinePlugin(host, ppm, pose_net, train_host=True, num_scales=m.num_scales)
-    model.rca_form, model.rca_g = cfg.loss.rca_form, cfg.loss.g
+            model = RefinePlugin(host, ppm, pose_net, train_host=True, num_scales=m.num_scales,
+                                 rca_form=cfg.loss.rca_form, rca_g=cfg.loss.g)
     return model

@@ -38,10 +38,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from physdepth.constants import MAX_DEPTH, RCA_G
 from physdepth.errors import UserError
 
 FORMS = ("exp", "linear", "quadratic", "koschmieder")
-G_DEFAULT = 1.3938
+G_DEFAULT = RCA_G
 MU_REF = 0.05                      # m⁻¹; μ at which the paper's a, b, c apply
 LINEAR_AB = (0.0095, 0.05)         # the supplement's linear form
 QUADRATIC_ABC = (0.0095, 0.05, 1.0)  # the supplement's quadratic form
@@ -100,7 +101,7 @@ def _require_airlight(airlight):
 
 
 def rca_depth(f_r: torch.Tensor, mu: torch.Tensor | float, lam: torch.Tensor | float,
-              g: float = G_DEFAULT, form: str = "exp", max_depth: float = 80.0,
+              g: float = G_DEFAULT, form: str = "exp", max_depth: float = MAX_DEPTH,
               mu_ref: float = MU_REF, airlight: torch.Tensor | float | None = None) -> torch.Tensor:
     """Invert the attenuation model: the depth d_R at which radiance f(R) is observed.
 
@@ -160,7 +161,7 @@ def fill_holes(depth: torch.Tensor, max_depth: float) -> torch.Tensor:
 
 
 def attenuate(image: Any, depth: Any, beta: Any, airlight: Any = DEFAULT_AIRLIGHT,
-              max_depth: float = 80.0) -> Any:
+              max_depth: float = MAX_DEPTH) -> Any:
     """Volumetric scattering: I' = I·t + A·(1 − t), t = exp(−β·D).
 
     ``image`` is (3, H, W) or (B, 3, H, W) in [0, 1]; ``depth`` (H, W), (1, H, W) or (B, 1, H, W)

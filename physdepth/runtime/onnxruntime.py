@@ -12,10 +12,11 @@ from pathlib import Path
 import torch
 
 from physdepth.config import Config, ConfigError, config_from_dict
+from physdepth.constants import CONFIG_KEY
 from physdepth.errors import UserError
 from physdepth.runtime.base import PredictorBase, run_at_size, run_in_batches
 
-META_CONFIG = "physdepth_config"
+META_CONFIG = CONFIG_KEY
 META_SIZE = "physdepth_input_size"
 META_METRIC = "physdepth_metric"
 META_NAME = "physdepth_name"

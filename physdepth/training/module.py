@@ -18,13 +18,13 @@ import torch
 from physdepth.config import Config, ConfigError, TrainConfig, config_from_dict
 from physdepth.data.registry import build_dataset
 from physdepth.data.sampler import ResumableSampler
+from physdepth.constants import CONFIG_KEY
 from physdepth.errors import UserError
 from physdepth.signals import keep_fatal_signal_handlers
 from physdepth.losses.objective import compute_losses, loss_config_at
 from physdepth.models.build import build_model
 
 log = logging.getLogger(__name__)
-CONFIG_KEY = "physdepth_config"
 RNG_KEY = "physdepth_rng_state"
 SELECTION_KEY = "physdepth_selection"   # the checkpoint's record for train.select (best weights)
 # train.schedule=step: the LR drops to lr x lr_final_ratio from this fraction of max_steps on

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
 
 PRETRAIN_SEED = 7000          # street seed of the pretraining world (the ablation renders seed 1000)
@@ -59,7 +60,7 @@ class RedDepthHead(nn.Module):
     """PPM features (strides 8, 16, 32) → depth at the input size: a light top-down merge. Used
     only to give the red-channel ConvNeXt a depth task; not part of PhysDepth."""
 
-    def __init__(self, channels: list[int], width: int = 48, max_depth: float = 80.0) -> None:
+    def __init__(self, channels: list[int], width: int = 48, max_depth: float = MAX_DEPTH) -> None:
         super().__init__()
         self.lateral = nn.ModuleList(nn.Conv2d(c, width, 1) for c in channels)
         self.out = nn.Sequential(nn.Conv2d(width, width, 3, padding=1), nn.ELU(), nn.Conv2d(width, 1, 3, padding=1))

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from physdepth.geometry import intrinsics_from_fov
 from physdepth.errors import DataError, UserError
 
 log = logging.getLogger(__name__)
@@ -122,8 +123,7 @@ def _intrinsics(args: argparse.Namespace, h: int, w: int) -> np.ndarray:
     else:
         if not 1 < args.fov < 179:
             raise UserError(f"--fov {args.fov}: must be between 1 and 179 degrees")
-        fx = fy = (w / 2) / math.tan(math.radians(args.fov) / 2)
-        cx, cy = w / 2, h / 2
+        return intrinsics_from_fov(w, h, args.fov)
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float32)
 
 

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.config import excerpt, show
 from physdepth.errors import DataError
 from physdepth.files.safe_pickle import NPY_ERRORS, load_npz_array
@@ -138,14 +139,14 @@ class KittiDataset(TripletDataset):
     static and skipped), `crop` (WxH centre crop, default none), `condition` (default day).
     """
 
-    EVAL_PROTOCOL = dict(max_depth=80.0, min_depth=1e-3, crop="garg", median_scaling=True,
+    EVAL_PROTOCOL = dict(max_depth=MAX_DEPTH, min_depth=1e-3, crop="garg", median_scaling=True,
                          gt_source="Eigen test split, projected Velodyne (gt_depths.npz)")
 
     def __init__(self, root: str | Path, split: str = "train", height: int = 192, width: int = 640,
                  with_sources: bool = True, *, split_file: str | Path | None = None,
                  gt: str = "auto", gt_depths: str | Path | None = None, gt_root: str | Path | None = None,
                  min_distance: float = 0.01, crop: Any = None, condition: str = "day",
-                 max_depth: float = 80.0):
+                 max_depth: float = MAX_DEPTH):
         super().__init__(height, width, with_sources, crop=parse_size(crop, "crop"))
         self.root = Path(root)
         if not self.root.is_dir():

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.config import show
 from physdepth.errors import DataError, UserError
 from physdepth.data.readers.triplets import (Entry, Line, TripletDataset, check_K, check_split, is_static, load_npy,
@@ -46,7 +47,7 @@ CONDITIONS = ("day", "night", "rain")
 # CAM_FRONT intrinsics of the nuScenes release at 1600×900 (calibrated_sensor table; the cameras
 # of the fleet differ by about 1 %), used only when a test set ships no intrinsics.
 NOMINAL_K = np.array([[1266.417, 0.0, 816.267], [0.0, 1266.417, 491.507], [0.0, 0.0, 1.0]], dtype=np.float32)
-_PROTOCOL = dict(max_depth=80.0, min_depth=1e-3, crop=None, median_scaling=True,
+_PROTOCOL = dict(max_depth=MAX_DEPTH, min_depth=1e-3, crop=None, median_scaling=True,
                  gt_source="LIDAR_TOP projected into CAM_FRONT, centre crop 1536x768")
 
 
@@ -74,7 +75,7 @@ class NuScenesDataset(TripletDataset):
     def __init__(self, root: str | Path, split: str = "train", height: int = 384, width: int = 768,
                  with_sources: bool = True, *, condition: str = "night",
                  split_file: str | Path | None = None, crop: Any = (1536, 768),
-                 max_depth: float = 80.0):
+                 max_depth: float = MAX_DEPTH):
         super().__init__(height, width, with_sources, crop=parse_size(crop, "crop"), native_size=NATIVE_SIZE)
         self.root = Path(root)
         if not self.root.is_dir():
@@ -212,7 +213,7 @@ class NuScenesDevkitDataset(TripletDataset):
 
     def __init__(self, root: str | Path, split: str = "train", height: int = 384, width: int = 768,
                  with_sources: bool = True, *, condition: str = "night", version: str = "v1.0-trainval",
-                 crop: Any = (1536, 768), max_depth: float = 80.0, min_distance: float = 0.01):
+                 crop: Any = (1536, 768), max_depth: float = MAX_DEPTH, min_distance: float = 0.01):
         super().__init__(height, width, with_sources, crop=parse_size(crop, "crop"), native_size=NATIVE_SIZE)
         NuScenes, create_splits_scenes = _devkit()
         self.split = check_split(split)
