@@ -10,7 +10,7 @@ import math
 import os
 import stat
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
@@ -153,6 +153,15 @@ def atomic_path(path: str | os.PathLike, root: str | os.PathLike | None = None) 
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any],
+                 root: str | os.PathLike | None = None) -> Path:
+    """Call ``write(tmp)`` on a temporary path beside ``path``, then move it onto ``path``
+    (:func:`atomic_path`); returns ``path``."""
+    with atomic_path(path, root) as tmp:
+        write(tmp)
+    return Path(path)
 
 
 @contextmanager

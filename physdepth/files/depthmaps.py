@@ -2,11 +2,12 @@
 Every file is written under a temporary name and renamed when complete."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from physdepth.files.atomic import write_atomic
 
 
 def inverse_depth_range(depth: np.ndarray, percentile: float = 95.0) -> tuple[float, float]:
@@ -38,20 +39,9 @@ def colorize_depth(depth: np.ndarray, vmax_percentile: float = 95.0) -> np.ndarr
     return colorize_fixed(depth, *inverse_depth_range(depth, vmax_percentile))
 
 
-def _atomic(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def save_png(path: str | Path, array: np.ndarray) -> None:
     """Write an image array (uint8 RGB or uint16 gray) as PNG atomically."""
-    _atomic(Path(path), lambda p: Image.fromarray(array).save(p, format="PNG"))
+    write_atomic(Path(path), lambda p: Image.fromarray(array).save(p, format="PNG"))
 
 
 def save_depth_outputs(stem: str | Path, depth: np.ndarray, rgb: np.ndarray | None = None,
@@ -63,7 +53,7 @@ def save_depth_outputs(stem: str | Path, depth: np.ndarray, rgb: np.ndarray | No
     paths = [stem.with_name(stem.name + "_depth.png"), stem.with_name(stem.name + "_depth.npy"),
              stem.with_name(stem.name + "_depth16.png")]
     save_png(paths[0], colorize_depth(depth))
-    _atomic(paths[1], lambda p: np.save(open(p, "wb"), depth))
+    write_atomic(paths[1], lambda p: np.save(open(p, "wb"), depth))
     save_png(paths[2], np.clip(np.round(depth * 256.0), 0, 65535).astype(np.uint16))
     if K is not None:
         paths.append(stem.with_name(stem.name + ".ply"))
@@ -103,4 +93,4 @@ def write_ply(path: str | Path, depth: np.ndarray, K: np.ndarray, rgb: np.ndarra
         with open(p, "wb") as f:
             f.write(header.encode("ascii"))
             f.write(data.tobytes())
-    _atomic(Path(path), write)
+    write_atomic(Path(path), write)

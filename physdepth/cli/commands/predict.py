@@ -287,14 +287,15 @@ class _Writer:
         return [(depth[i, 0].float().numpy(), None) for i in range(len(batch))]
 
     def save(self, stem: str, rgb: np.ndarray, depth: np.ndarray, d_r: np.ndarray | None) -> None:
-        from physdepth.files.depthmaps import _atomic, colorize_depth, save_depth_outputs, save_png
+        from physdepth.files.depthmaps import colorize_depth, save_depth_outputs, save_png
+        from physdepth.files.atomic import write_atomic
         K = _intrinsics(self.args, *depth.shape) if self.args.ply else None
         self.K_used = K if K is not None else self.K_used
         save_depth_outputs(self.out / stem, depth, rgb, K)
         if d_r is not None:
             base = self.out / stem
             d_r = np.asarray(d_r, dtype=np.float32)
-            _atomic(base.with_name(base.name + "_dR.npy"), lambda p: np.save(open(p, "wb"), d_r))
+            write_atomic(base.with_name(base.name + "_dR.npy"), lambda p: np.save(open(p, "wb"), d_r))
             save_png(base.with_name(base.name + "_dR.png"), colorize_depth(d_r))
         self.count += 1
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import re
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import torch
 from PIL import Image
 
 from physdepth.config import excerpt, show
+from physdepth.files.atomic import write_atomic
 from physdepth.errors import DataError
 from physdepth.data.sample import clean_depth, make_sample
 from physdepth.files.images import load_rgb
@@ -210,18 +210,12 @@ class FolderDataset(torch.utils.data.Dataset):
 
 
 # ----------------------------------------------------------------------------------- writer
-def _atomic_save(path: Path, save) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    save(tmp)
-    os.replace(tmp, path)
-
-
 def write_calib(path: str | Path, K: np.ndarray) -> None:
     """Write K as calib.json (fx, fy, cx, cy)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2])}
-    _atomic_save(path, lambda p: p.write_text(json.dumps(data, indent=1)))
+    write_atomic(path, lambda p: p.write_text(json.dumps(data, indent=1)))
 
 
 def write_frame(root: str | Path, sequence: str, frame: int, rgb: np.ndarray,
@@ -231,12 +225,12 @@ def write_frame(root: str | Path, sequence: str, frame: int, rgb: np.ndarray,
     (seq_dir / "rgb").mkdir(parents=True, exist_ok=True)
     if rgb.dtype != np.uint8:
         rgb = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    _atomic_save(seq_dir / "rgb" / f"{frame:06d}.png", lambda p: Image.fromarray(rgb).save(p, format="PNG"))
+    write_atomic(seq_dir / "rgb" / f"{frame:06d}.png", lambda p: Image.fromarray(rgb).save(p, format="PNG"))
     if depth is not None:
         (seq_dir / "depth").mkdir(exist_ok=True)
         d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
         d16 = np.clip(np.round(d * 256.0), 0, 65535).astype(np.uint16)
-        _atomic_save(seq_dir / "depth" / f"{frame:06d}.png",
+        write_atomic(seq_dir / "depth" / f"{frame:06d}.png",
                      lambda p: Image.fromarray(d16).save(p, format="PNG"))
 
 
@@ -246,13 +240,13 @@ def write_sequence_meta(root: str | Path, sequence: str, distances: list[float],
     seq_dir = Path(root) / sequence
     seq_dir.mkdir(parents=True, exist_ok=True)
     text = "".join(f"{i} {d:.6f}\n" for i, d in enumerate(distances))
-    _atomic_save(seq_dir / "speed.txt", lambda p: p.write_text(text))
+    write_atomic(seq_dir / "speed.txt", lambda p: p.write_text(text))
     if condition:
-        _atomic_save(seq_dir / "condition.txt", lambda p: p.write_text(condition + "\n"))
+        write_atomic(seq_dir / "condition.txt", lambda p: p.write_text(condition + "\n"))
 
 
 def write_split(root: str | Path, split: str, entries: list[tuple[str, int]]) -> None:
     """Write <split>.txt with '<sequence> <frame>' lines."""
     path = Path(root) / f"{split}.txt"
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_save(path, lambda p: p.write_text("".join(f"{s} {f}\n" for s, f in entries)))
+    write_atomic(path, lambda p: p.write_text("".join(f"{s} {f}\n" for s, f in entries)))
