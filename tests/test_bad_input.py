@@ -1,7 +1,7 @@
 """A bad-input corpus run through the CLI: every case is handled as documented or refused cleanly.
 
 Each case builds its own broken input (images, depth ground truth, split files, intrinsics,
-configs, checkpoints) and runs `physdepth.cli.main` in-process. Checked for every case: the exit
+configs, checkpoints) and runs `physdepth.cli.dispatch` in-process. Checked for every case: the exit
 code (0 = converted / skipped, 2 = refused), a one-line error naming the file or value on
 refusal, no traceback, and no output files left behind by a refusal.
 """
@@ -593,7 +593,7 @@ def test_clean_depth_refuses_wrong_rank():
 def test_model_b_fills_holes_at_the_study_cap_not_the_network_range(tmp_path, monkeypatch):
     """Model B (data.augment_attenuation) gives holes in the ground truth the depth the study gives
     them: the data's protocol cap (RobotCar 50 m), not model.max_depth (80 m)."""
-    import physdepth.evaluation.study as study
+    import physdepth.physics.attenuation as study
     from physdepth.config import Config, apply_overrides
     from physdepth.training.module import PhysDepthModule
 

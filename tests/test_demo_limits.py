@@ -42,11 +42,11 @@ def _clip(path: Path, frames: int = 4, h: int = 48, w: int = 64) -> Path:
 
 # --------------------------------------------------------------------------- type and size
 def test_uploads_are_judged_by_name_and_content_before_any_decoder(tmp_path, monkeypatch):
-    import physdepth.files.video as video
+    import physdepth.files.images as images
 
     def no_decoder(*_a, **_k):
         raise AssertionError("a refused upload reached the image decoder")
-    monkeypatch.setattr(video, "read_photo", no_decoder)
+    monkeypatch.setattr(images, "read_photo", no_decoder)
     cases = {
         "page.html": (b"<html><script>alert(1)</script></html>", "by its name"),
         "logo.svg": (b"<svg xmlns='http://www.w3.org/2000/svg'/>", "by its name"),

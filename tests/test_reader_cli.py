@@ -55,7 +55,7 @@ def _evaluate_cli(spec, run, out, monkeypatch, extra=()):
         seen.update(protocol=protocol, dataset=dataset, kwargs=kwargs)
         return real(predict_fn, dataset, protocol, **kwargs)
 
-    monkeypatch.setattr(evaluate_mod, "evaluate", spy)
+    monkeypatch.setattr(importlib.import_module("physdepth.cli.commands.evaluate"), "evaluate", spy)
     assert main(["evaluate", "--checkpoint", str(run), "--data", spec, "--json", str(out),
                  "--no-progress", *extra]) == 0
     return json.loads(out.read_text()), seen

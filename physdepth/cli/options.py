@@ -10,6 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from physdepth.errors import UserError
+from physdepth.data import registry
+from physdepth.evaluation.evaluate import Protocol
 
 DEFAULT_SIZE = (192, 640)  # only when neither the model nor the options give an input size
 
@@ -34,14 +36,12 @@ def add_protocol_arguments(p: argparse.ArgumentParser) -> None:
 
 def dataset_defaults(spec: str) -> dict[str, Any]:
     """The field's protocol for this dataset (caps, crop) from the data registry, if it has one."""
-    from physdepth.data import registry
     fn = getattr(registry, "default_protocol", None)
     return dict(fn(spec)) if fn is not None else {"dataset": spec}
 
 
 def build_protocol(args: argparse.Namespace, dataset: Any = None):
     """Protocol = dataset defaults (registry), overridden by the command-line options."""
-    from physdepth.evaluation.evaluate import Protocol
     defaults = dataset_defaults(args.data)
     fields = {k: defaults[k] for k in ("min_depth", "max_depth", "median_scaling", "crop")
               if k in defaults}
@@ -71,8 +71,7 @@ def open_dataset(args: argparse.Namespace, size: tuple[int, int]):
     """The dataset of --data/--split at `size`, cut to --max-images."""
     from torch.utils.data import Subset
 
-    from physdepth.data.registry import build_dataset
-    dataset = build_dataset(args.data, args.split, size[0], size[1], with_sources=False)
+    dataset = registry.build_dataset(args.data, args.split, size[0], size[1], with_sources=False)
     if args.max_images is not None:
         if args.max_images < 1:
             raise UserError(f"--max-images must be >= 1, got {args.max_images}")

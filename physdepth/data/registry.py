@@ -7,6 +7,14 @@ from typing import Any
 
 from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
+from physdepth.config import ConfigError, _BoundedLoader, excerpt
+from physdepth.data.readers.folder import FolderDataset
+from physdepth.data.readers.kitti import KittiDataset
+from physdepth.data.readers.nuscenes import NuScenesDataset
+from physdepth.data.readers.robotcar import RobotCarDataset
+from physdepth.data.readers.triplets import number
+from physdepth.data.synth.cache import DEFAULT_MAX_GB
+from physdepth.data.synth.dataset import SyntheticDataset
 
 KINDS = ("synth", "folder", "kitti", "robotcar", "nuscenes")
 
@@ -50,7 +58,6 @@ def parse_spec(spec: str) -> DataSpec:
 
 def _quote(spec: str) -> str:
     """The spec for messages: quoted, at most 200 characters."""
-    from physdepth.config import excerpt
     return excerpt(repr(spec), 200)
 
 
@@ -63,16 +70,12 @@ def _is_dir(location: str) -> bool:
 
 def _reader(kind: str):
     if kind == "folder":
-        from physdepth.data.readers.folder import FolderDataset
         return FolderDataset
     if kind == "kitti":
-        from physdepth.data.readers.kitti import KittiDataset
         return KittiDataset
     if kind == "robotcar":
-        from physdepth.data.readers.robotcar import RobotCarDataset
         return RobotCarDataset
     if kind == "nuscenes":
-        from physdepth.data.readers.nuscenes import NuScenesDataset
         return NuScenesDataset
     raise AssertionError(kind)
 
@@ -82,7 +85,6 @@ def _typed(value: str) -> Any:
     (no alias bombs, no deep nesting); text that is not YAML stays text."""
     import yaml
 
-    from physdepth.config import ConfigError, _BoundedLoader
     try:
         return yaml.load(value, Loader=_BoundedLoader)  # noqa: S506 - a SafeLoader
     except (yaml.YAMLError, ConfigError, RecursionError):
@@ -102,8 +104,6 @@ def build_dataset(spec: str, split: str, height: int, width: int, with_sources: 
     parsed = parse_spec(spec)
     options = {k: _typed(v) for k, v in parsed.options}
     if parsed.kind == "synth":
-        from physdepth.data.synth.cache import DEFAULT_MAX_GB
-        from physdepth.data.synth.dataset import SyntheticDataset
         cache = {} if cache_dir is None else dict(
             cache_dir=cache_dir, cache_max_gb=DEFAULT_MAX_GB if cache_max_gb is None else cache_max_gb)
         return SyntheticDataset(condition=parsed.location, split=split,
@@ -116,7 +116,6 @@ def build_dataset(spec: str, split: str, height: int, width: int, with_sources: 
     except TypeError as exc:
         raise UserError(f"--data {_quote(spec)}: {exc}") from None
     except OSError as exc:  # an option naming a path the file system refuses (too long, no access)
-        from physdepth.config import excerpt
         raise UserError(f"--data {_quote(spec)}: {excerpt(str(exc), 200)}") from None
 
 
@@ -130,7 +129,6 @@ def default_protocol(spec: str) -> dict[str, Any]:
     # A depth cap chosen in the spec (e.g. robotcar:DIR,max_depth=40) is the evaluation cap too.
     for key in ("max_depth", "min_depth"):
         if key in parsed.option_dict:
-            from physdepth.data.readers.triplets import number
             try:
                 proto[key] = number(_typed(parsed.option_dict[key]), key, positive=True)
             except UserError as exc:

@@ -25,6 +25,17 @@ import torch
 from physdepth.constants import MAX_DEPTH
 from physdepth.geometry import intrinsics_from_fov
 from physdepth.errors import DataError, UserError
+from physdepth.config import Config
+from physdepth.data.synth.dataset import render_sequence
+from physdepth.evaluation.metrics import depth_metrics
+from physdepth.files.depthmaps import save_depth_outputs
+from physdepth.files import images as image_files
+from physdepth.files.video import DepthVideoWriter, probe_video, to_browser_mp4
+from physdepth.files import video as video_files
+from physdepth.models.physdepth import PhysDepth, model_config
+from physdepth.physics.attenuation import attenuate
+from physdepth.runtime import load as runtime_load
+from physdepth.runtime.pytorch import Predictor
 
 log = logging.getLogger(__name__)
 
@@ -67,9 +78,6 @@ class DemoModel:
 
 def untrained_model(height: int = 96, width: int = 320) -> DemoModel:
     """The tiny preset with random weights, labelled as such (its depth means nothing)."""
-    from physdepth.config import Config
-    from physdepth.runtime.pytorch import Predictor
-    from physdepth.models.physdepth import PhysDepth, model_config
     torch.manual_seed(0)
     cfg = Config()
     cfg.model = model_config("tiny")
@@ -82,7 +90,6 @@ def resolve_models(checkpoints: list[str] | None, device: str = "cpu", precision
                    default_run: Path = DEFAULT_RUN) -> tuple[list[DemoModel], str]:
     """(models, notice) for `physdepth demo`: the given checkpoints (at most two), else the default
     run directory when it exists, else the untrained tiny model with a notice saying so."""
-    from physdepth.runtime.load import load
     checkpoints = list(checkpoints or [])
     if len(checkpoints) > 2:
         raise UserError(f"--checkpoint given {len(checkpoints)} times: the demo compares at most two models")
@@ -98,7 +105,7 @@ def resolve_models(checkpoints: list[str] | None, device: str = "cpu", precision
             return [untrained_model()], notice
     models = []
     for ck in checkpoints:
-        p = load(ck, device=device, precision=precision)
+        p = runtime_load.load(ck, device=device, precision=precision)
         models.append(DemoModel(p, f"{p.name} ({'metric' if p.metric else 'relative'} depth)"))
     if len(models) == 2 and models[0].label == models[1].label:
         models[1].label += " #2"
@@ -121,7 +128,6 @@ class Source:
 
 @lru_cache(maxsize=16)
 def _render_sample(condition: str, height: int, width: int, index: int) -> tuple[np.ndarray, np.ndarray]:
-    from physdepth.data.synth.dataset import render_sequence
     fr = render_sequence(condition, n_frames=1, height=height, width=width, seed=0, split="test",
                          index=index)
     return (fr.rgb[0] * 255 + 0.5).astype(np.uint8), fr.depth[0].astype(np.float32)
@@ -205,10 +211,9 @@ def load_upload(path: str | os.PathLike | None, max_bytes: int = MAX_UPLOAD_BYTE
     """An uploaded image file, upright (EXIF), as a Source without ground truth; any problem is a
     UserError with a message for the page (never an exception from a decoder). Name, size and
     content type are checked (`check_upload`) before the decoder sees the file."""
-    from physdepth.files.images import read_photo
     path, shown, size = check_upload(path, "image", max_bytes)
     try:
-        rgb = read_photo(path)
+        rgb = image_files.read_photo(path)
     except DataError as exc:
         raise UserError(str(exc).replace(str(path), shown)) from None
     except Exception as exc:  # noqa: BLE001 (any decoder failure is the upload's problem)
@@ -299,7 +304,6 @@ def analyse(source: Source, models: list[DemoModel], out_dir: str | os.PathLike,
     """Depth (and d_R) of each model on the source, with downloads: float32 `.npy`, 16-bit PNG
     (metres × 256) and a coloured `.ply` point cloud (intrinsics from a `fov`° horizontal field
     of view)."""
-    from physdepth.files.depthmaps import save_depth_outputs
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     h, w = source.rgb.shape[:2]
@@ -348,7 +352,6 @@ def parse_colour(colour: str | None) -> tuple[float, float, float]:
 
 def fog(source_rgb: np.ndarray, depth: np.ndarray, beta: float, airlight) -> np.ndarray:
     """The study's attenuation I·t + A(1 − t), t = exp(−β·D), on a uint8 image → uint8 image."""
-    from physdepth.physics.attenuation import attenuate
     img = torch.from_numpy(source_rgb).permute(2, 0, 1).float() / 255.0
     out = attenuate(img, torch.from_numpy(np.asarray(depth, np.float32)), float(beta), airlight)
     return (out.permute(1, 2, 0).numpy() * 255 + 0.5).clip(0, 255).astype(np.uint8)
@@ -382,7 +385,6 @@ def fog_lab(source: Source, beta: float, airlight, models: list[DemoModel],
     foggy prediction against the same model's clear-air prediction (not accuracy). `curves`
     collects (β → AbsRel) per model across calls; `reference` is the precomputed clear-air depth
     of an upload (else it is predicted here)."""
-    from physdepth.evaluation.metrics import depth_metrics
     beta = float(beta)
     if not (math.isfinite(beta) and 0.0 <= beta <= 1.0):
         raise UserError(f"β {beta}: must be between 0 and 1 /m")
@@ -426,7 +428,6 @@ def depth_video(path: str | os.PathLike, model: DemoModel, out_dir: str | os.Pat
     OpenCV file —, the OpenCV 'mp4v' file, frames written). `progress(fraction, text)` is called
     after every frame. Every frame (not only the first: a clip may change resolution) is held to
     `max_pixels` before the model sees it; a refused clip leaves no output file."""
-    from physdepth.files.video import DepthVideoWriter, iter_video, probe_video, to_browser_mp4
     path, shown, _ = check_upload(path, "video", max_bytes)
     try:
         info = probe_video(path)
@@ -442,7 +443,7 @@ def depth_video(path: str | os.PathLike, model: DemoModel, out_dir: str | os.Pat
     n = 0
     try:
         with writer:
-            for index, rgb in iter_video(path):
+            for index, rgb in video_files.iter_video(path):
                 if n >= max_frames:
                     break
                 h, w = rgb.shape[:2]

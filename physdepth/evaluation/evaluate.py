@@ -19,6 +19,7 @@ from torch.utils.data import DataLoader
 from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
 from physdepth.evaluation.metrics import CROPS, METRIC_NAMES, depth_metrics_many
+from physdepth.data.readers.triplets import collate_samples
 
 PredictFn = Callable[[torch.Tensor], Any]
 
@@ -174,7 +175,6 @@ def as_loader(data: Any, batch_size: int) -> Iterable[dict]:
     if hasattr(data, "__getitem__") and hasattr(data, "__len__"):
         if batch_size < 1:
             raise UserError(f"batch size must be >= 1, got {batch_size}")
-        from physdepth.data.readers.triplets import collate_samples
         return DataLoader(data, batch_size=batch_size, shuffle=False, num_workers=0,
                           collate_fn=collate_samples)
     if isinstance(data, Iterable):

@@ -23,6 +23,7 @@ from physdepth.errors import UserError
 from physdepth.evaluation.evaluate import PredictFn, Protocol, as_loader, run_predictor
 from physdepth.evaluation.metrics import valid_mask
 from physdepth.physics.attenuation import DEFAULT_AIRLIGHT, airlight_tensor, attenuate, fill_holes
+from physdepth.files.atomic import save_figure_atomic
 
 DEFAULT_BETAS: tuple[float, ...] = tuple(round(0.005 * i, 12) for i in range(11))  # 0 … 0.05
 CONSTANT_TOL = 1e-6  # an error range (max − min AbsRel over β) below this counts as constant
@@ -329,7 +330,6 @@ def plot_study(result: StudyResult, path: Any, dpi: int = 150) -> Any:
     written atomically to ``path``."""
     from matplotlib.figure import Figure  # no pyplot: no global backend state
 
-    from physdepth.files.atomic import save_figure_atomic
 
     fig = Figure(figsize=(6.4, 4.4), layout="constrained")
     ax = fig.add_subplot()

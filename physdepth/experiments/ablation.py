@@ -23,6 +23,14 @@ from typing import Any
 from physdepth.errors import UserError
 from physdepth.experiments.seeds import mean_std
 from physdepth.training.reproducibility import git_state
+from physdepth.data.readers.folder import FolderDataset
+from physdepth.data.synth.dataset import write_synthetic
+from physdepth.evaluation.evaluate import Protocol, evaluate
+from physdepth.evaluation.study import DEFAULT_BETAS, attenuation_study
+from physdepth.files.atomic import write_json_atomic
+from physdepth.physics.dark_channel import DarkChannelPrior
+from physdepth.runtime import load as runtime_load
+from physdepth.training.pretrain import pretrained_overrides
 
 PHYSDEPTH = ["model.use_ppm=true", "loss.rca=1.0"]
 BASE = ["model.use_ppm=false", "loss.rca=0"]
@@ -209,7 +217,6 @@ def select(rows: str) -> list[Row]:
 
 def prepare_data(out: Path, condition: str, budget: Budget) -> Path:
     """Render the condition's train / val / test frames once (skipped when already there)."""
-    from physdepth.data.synth.dataset import write_synthetic
     root = out / "data" / f"{condition}-{budget.width}x{budget.height}"
     if not (root / "test.txt").is_file():
         write_synthetic(root, condition=condition, sequences=budget.sequences, frames=budget.frames,
@@ -241,7 +248,6 @@ def start_overrides(row: Row, budget: Budget) -> list[str]:
     """The weight files a row starts from: the pretrained folder's, unless the row is scratch."""
     if row.scratch or not budget.pretrained:
         return []
-    from physdepth.training.pretrain import pretrained_overrides
     return pretrained_overrides(budget.pretrained)
 
 
@@ -297,7 +303,6 @@ def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: 
               "curve": learning_curve(run_dir), "resumed": was_resumed(run_dir),
               # the code that scored it (and, unless resumed across a change, trained it)
               "code": git_state()}
-    from physdepth.files.atomic import write_json_atomic
     write_json_atomic(result_path, result)
     if record is not None:
         write_json_atomic(record, result)
@@ -338,8 +343,6 @@ def _score(predict_fn: Any, data_root: Path, split: str, budget: Budget, name: s
     """Mean Eigen metrics of ``predict_fn`` on the first ``budget.eval_images`` of a split."""
     import torch
 
-    from physdepth.data.readers.folder import FolderDataset
-    from physdepth.evaluation.evaluate import Protocol, evaluate
     ds = FolderDataset(data_root, split, budget.height, budget.width, with_sources=False)
     subset = torch.utils.data.Subset(ds, range(min(len(ds), budget.eval_images)))
     proto = Protocol(split=split, dataset=f"folder:{data_root.name}", gt_source="synthetic z-depth")
@@ -351,10 +354,7 @@ def score_run(run_dir: Path, data_root: Path, budget: Budget,
     """val + test Eigen metrics and the test attenuation-study score of a finished run; with a
     PPM that has RCA outputs, d_R's own metrics (``d_r``); with ``transfer`` ({condition:
     folder}), test metrics on those conditions too (``transfer``, and ``d_r_transfer``)."""
-    from physdepth.data.readers.folder import FolderDataset
-    from physdepth.runtime.load import load
-    from physdepth.evaluation.study import DEFAULT_BETAS, attenuation_study
-    predictor = load(run_dir)
+    predictor = runtime_load.load(run_dir)
     out: dict[str, Any] = {split: _score(predictor, data_root, split, budget) for split in ("val", "test")}
     physics = predictor.physics_predictor() if predictor.has_physics else None
     if physics is not None:
@@ -374,7 +374,6 @@ def score_run(run_dir: Path, data_root: Path, budget: Budget,
 
 def dcp_reference(data_root: Path, budget: Budget) -> dict[str, float]:
     """Test metrics of the training-free dark-channel-prior depth (median scaled)."""
-    from physdepth.physics.dark_channel import DarkChannelPrior
     return _score(DarkChannelPrior(), data_root, "test", budget, name="dcp")
 
 
@@ -439,7 +438,6 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
         outcomes = list(pool.map(one, tasks))
     results = [r for r in outcomes if "error" not in r]
     failures = [r for r in outcomes if "error" in r]
-    from physdepth.files.atomic import write_json_atomic
     constants = {c: constant_reference(root, budget) for c, root in roots.items()}
     dcp = {c: dcp_reference(root, budget) for c, root in roots.items()}
     write_json_atomic(out / "ablation.json", {"budget": budget.__dict__, "constant": constants,

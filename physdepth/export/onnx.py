@@ -27,6 +27,8 @@ from physdepth.errors import UserError
 from physdepth.export.quantize import QUANT_MODES, QuantizeReport, quantize_onnx
 from physdepth.runtime.onnxruntime import (INPUT_NAME, META_CONFIG, META_DYNAMIC, META_METRIC, META_NAME,
                                           META_SIZE, OUTPUT_NAME, SessionRunner)
+from physdepth.models.checkpoint import load_model
+from physdepth.models.reparam import fold_reparameterizable, has_reparameterizable
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +124,6 @@ def _resolve_model(checkpoint_or_model, cfg: Config | None) -> tuple[nn.Module, 
     encoders come folded (an in-memory model is copied first, so the caller's stays trainable)."""
     import copy
 
-    from physdepth.models.reparam import fold_reparameterizable, has_reparameterizable
     if isinstance(checkpoint_or_model, nn.Module) and has_reparameterizable(checkpoint_or_model):
         checkpoint_or_model = fold_reparameterizable(copy.deepcopy(checkpoint_or_model))
     if isinstance(checkpoint_or_model, nn.Module):
@@ -132,7 +133,6 @@ def _resolve_model(checkpoint_or_model, cfg: Config | None) -> tuple[nn.Module, 
             if getattr(model, "cfg", None) is not None:
                 cfg.model = model.cfg
         return model.eval(), cfg, getattr(cfg.model, "preset", "physdepth")
-    from physdepth.models.checkpoint import load_model
     path = Path(checkpoint_or_model)
     model, loaded = load_model(path)
     model = fold_reparameterizable(model)

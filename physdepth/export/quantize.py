@@ -39,6 +39,7 @@ import torch
 
 from physdepth.errors import UserError
 from physdepth.runtime.onnxruntime import INPUT_NAME, META_QUANT, META_SIZE, SessionRunner
+from physdepth.data.synth.dataset import render_sequence
 
 INT8_MAX_MEDIAN_REL = 0.02      # the bound: median |int8 - fp32| / fp32 depth on held-out frames
 QUANT_MODES = ("int8",)
@@ -55,7 +56,6 @@ def synthetic_frames(height: int, width: int, count: int, split: str, seed: int,
                      conditions: tuple[str, ...]) -> np.ndarray:
     """(count, 3, H, W) float32 RGB in [0, 1]: one noisy frame of a fresh street per item,
     cycling through ``conditions``."""
-    from physdepth.data.synth.dataset import render_sequence
     frames = []
     for i in range(count):
         clip = render_sequence(conditions[i % len(conditions)], 1, max(8, height), max(8, width),

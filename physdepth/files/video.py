@@ -13,6 +13,7 @@ import numpy as np
 from physdepth.errors import UserError
 from physdepth.files import images
 from physdepth.files.depthmaps import colorize_fixed, inverse_depth_range
+from physdepth.files.atomic import check_regular_target
 
 VIDEO_MODES = ("side-by-side", "depth", "none")
 def side_by_side(rgb: np.ndarray, depth_rgb: np.ndarray) -> np.ndarray:
@@ -125,7 +126,6 @@ class DepthVideoWriter:
         self.writer.release()
         self.writer = None
         try:
-            from physdepth.files.atomic import check_regular_target
             check_regular_target(self.path)  # never swap a device / FIFO for the video
         except UserError:
             self.tmp.unlink(missing_ok=True)

@@ -11,6 +11,8 @@ from typing import Any
 from torch import nn
 
 from physdepth.errors import UserError
+from physdepth.models.physdepth import PhysDepth
+from physdepth.models.plugin import build_plugged
 
 log = logging.getLogger(__name__)
 
@@ -29,10 +31,8 @@ def build_model(cfg: Any, seed: int | None = None) -> nn.Module:
     part they have in common (physdepth.rng). None: torch's global RNG, in construction order.
     """
     if cfg.model.host:
-        from physdepth.models.plugin import build_plugged  # a host model with the PPM plugged in
         model = build_plugged(cfg, seed=seed)
     else:
-        from physdepth.models.physdepth import PhysDepth
         model = PhysDepth(cfg.model, rca_outputs=cfg.loss.rca > 0, seed=seed,
                           rca_form=cfg.loss.rca_form, rca_g=cfg.loss.g)
     weight = cfg.loss.rca_attach_weight

@@ -24,6 +24,7 @@ from physdepth.constants import CONFIG_KEY
 from physdepth.errors import DataError, UserError
 from physdepth.files.safe_pickle import check_zip_member
 from physdepth.files.safetensors import MAX_WEIGHTS_BYTES, read_safetensors_header, write_safetensors
+from physdepth.models import build
 
 
 # Caps on what a Lightning checkpoint may declare (those of a .safetensors file: files.safetensors).
@@ -171,13 +172,12 @@ def check_resume_checkpoint(path: str | Path, cfg: Config) -> None:
     from, with the same safe reader as :func:`load_model`, before the run folder is written:
     code or bomb-like content, not PhysDepth's, a bad config, no training state, or weights
     that do not fit the run's model."""
-    from physdepth.models.build import build_model
     path = Path(path)
     ckpt = _load_lightning(path)
     _config(ckpt["hyper_parameters"][CONFIG_KEY], path)
     if not isinstance(ckpt.get("optimizer_states"), list) or not isinstance(ckpt.get("global_step"), int):
         raise UserError(f"{path}: not a resumable training checkpoint (no optimizer state or step)")
-    model = build_model(_without_weight_files(copy.deepcopy(cfg)))
+    model = build.build_model(_without_weight_files(copy.deepcopy(cfg)))
     _check_shapes(path, model, _model_state(ckpt), cfg.model.preset)
 
 
@@ -198,7 +198,6 @@ def _check_shapes(path: Path, model: torch.nn.Module, state: dict[str, torch.Ten
 
 def load_model(path: str | Path) -> tuple[torch.nn.Module, Config]:
     """Load a PhysDepth model (eval mode) from a run dir, `.safetensors` or Lightning `.ckpt`."""
-    from physdepth.models.build import build_model
     path = _resolve(Path(path))
     if path.suffix == ".safetensors":
         # the config is validated (sizes, nesting) before a single tensor is loaded
@@ -207,7 +206,7 @@ def load_model(path: str | Path) -> tuple[torch.nn.Module, Config]:
     else:
         cfg_dict, state = _read_lightning(path)
         cfg = _without_weight_files(_config(cfg_dict, path))
-    model = build_model(cfg)
+    model = build.build_model(cfg)
     _check_shapes(path, model, state, cfg.model.preset)
     model.load_state_dict(state, strict=True)
     return model.eval(), cfg

@@ -32,6 +32,8 @@ from physdepth.models.encoders import crop_to, pad_to_multiple
 from physdepth.models.output import DepthOutput, attach_physics
 from physdepth.models.pose import PoseNet
 from physdepth.models.ppm import PhysicalPriorModule
+from physdepth.models.hosts import build_host
+from physdepth.rng import seeded
 
 MODES = ("fusion", "refine")
 
@@ -364,8 +366,6 @@ def build_plugged(cfg: Any, seed: int | None = None) -> nn.Module:
     (physdepth.rng.seeded: the host alone and the host with the PPM start alike); None: torch's
     global RNG.
     """
-    from physdepth.models.hosts import build_host
-    from physdepth.rng import seeded
     m = cfg.model
     if m.use_ppm and m.plugin_mode not in MODES:
         raise UserError(f"model.plugin_mode={m.plugin_mode!r}: must be one of {', '.join(MODES)}")

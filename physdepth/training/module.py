@@ -16,13 +16,22 @@ import lightning as L
 import torch
 
 from physdepth.config import Config, ConfigError, TrainConfig, config_from_dict
-from physdepth.data.registry import build_dataset
+from physdepth.data.registry import default_protocol
+from physdepth.data import registry
 from physdepth.data.sampler import ResumableSampler
 from physdepth.constants import CONFIG_KEY
 from physdepth.errors import UserError
 from physdepth.signals import keep_fatal_signal_handlers
 from physdepth.losses.objective import compute_losses, loss_config_at
 from physdepth.models.build import build_model
+from physdepth.data.readers.triplets import collate_samples
+from physdepth.data.synth.cache import resolve_cache_dir
+from physdepth.data.transforms import hflip_batch
+from physdepth.evaluation.metrics import depth_metrics
+from physdepth.models.checkpoint import check_resume_checkpoint, save_weights
+from physdepth.physics import attenuation
+from physdepth.rng import stream_generator
+from physdepth.training.reproducibility import apply_threads
 
 log = logging.getLogger(__name__)
 RNG_KEY = "physdepth_rng_state"
@@ -145,7 +154,6 @@ class PhysDepthModule(L.LightningModule):
         step: a pure function of (train.seed, name, global step, rank) (physdepth.rng), so
         adding the PPM, the augmentation or any other draw changes none of them, and a resumed
         run draws exactly what the uninterrupted run drew."""
-        from physdepth.rng import stream_generator
         return stream_generator(self.cfg.train.seed, name, int(self.global_step),
                                 int(self.global_rank), device=device)
 
@@ -155,7 +163,6 @@ class PhysDepthModule(L.LightningModule):
         image = batch["image"]
         if not self.cfg.data.augment_attenuation:
             return image
-        from physdepth.physics.attenuation import attenuate
         with torch.no_grad():
             depth = batch["depth"]
             if isinstance(depth, (list, tuple)):  # native GT sizes that differ (collate_samples)
@@ -169,7 +176,7 @@ class PhysDepthModule(L.LightningModule):
             beta = torch.rand(image.shape[0], generator=self.stream("attenuation"))
             beta = beta.mul(self.cfg.data.augment_max_beta).tolist()
             holes = self.hole_depth()
-            return torch.stack([attenuate(img, d, b, max_depth=holes)
+            return torch.stack([attenuation.attenuate(img, d, b, max_depth=holes)
                                 for img, d, b in zip(image, depth, beta)]).clamp(0, 1)
 
     def hole_depth(self) -> float:
@@ -177,7 +184,6 @@ class PhysDepthModule(L.LightningModule):
         the cap of the protocol this data is evaluated and studied under (RobotCar 50 m, KITTI
         80 m, else train.eval_max_depth), as in the study, not the network's model.max_depth."""
         if getattr(self, "_hole_depth", None) is None:
-            from physdepth.data.registry import default_protocol
             proto = default_protocol(self.cfg.data.spec)
             self._hole_depth = float(proto.get("max_depth", self.cfg.train.eval_max_depth))
         return self._hole_depth
@@ -187,7 +193,6 @@ class PhysDepthModule(L.LightningModule):
             # Mirror half the samples (Monodepth2's augmentation, K kept consistent). Drawn from
             # the step's own stream: a resumed run flips the same samples, and no module or
             # other augmentation moves them.
-            from physdepth.data.transforms import hflip_batch
             flips = torch.rand(batch["image"].shape[0], generator=self.stream("flip")) < 0.5
             batch = hflip_batch(batch, flips)
         output = self.model(self._network_input(batch))
@@ -219,7 +224,6 @@ class PhysDepthModule(L.LightningModule):
     def _val_abs_rel(self, pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, float | None]:
         """One (1, H, W) prediction resized (bilinear) to its (1, Hg, Wg) ground truth, and its
         abs_rel there (None where the map has no valid ground truth)."""
-        from physdepth.evaluation.metrics import depth_metrics
         if pred.shape[-2:] != gt.shape[-2:]:
             pred = torch.nn.functional.interpolate(pred[None], size=gt.shape[-2:], mode="bilinear",
                                                    align_corners=False)[0]
@@ -418,8 +422,7 @@ class PhysDepthModule(L.LightningModule):
     # ------------------------------------------------------------------ data
     def _dataset(self, split: str, with_sources: bool, num_samples: int):
         d = self.cfg.data
-        from physdepth.data.synth.cache import resolve_cache_dir
-        return build_dataset(d.spec, split, d.height, d.width, with_sources=with_sources,
+        return registry.build_dataset(d.spec, split, d.height, d.width, with_sources=with_sources,
                              num_samples=num_samples, seed=self.cfg.train.seed,
                              cache_dir=resolve_cache_dir(d.cache_dir), cache_max_gb=d.cache_max_gb)
 
@@ -430,7 +433,6 @@ class PhysDepthModule(L.LightningModule):
         total = t.max_steps * d.batch_size * world
         sampler = ResumableSampler(len(dataset), total, seed=t.seed, rank=self.trainer.global_rank,
                                    world=world, start=self.resume_step * d.batch_size * world)
-        from physdepth.data.readers.triplets import collate_samples  # KITTI's train GT differs in size by date
         return torch.utils.data.DataLoader(
             dataset, batch_size=d.batch_size, sampler=sampler, num_workers=d.num_workers,
             drop_last=True, persistent_workers=False, pin_memory=torch.cuda.is_available(),
@@ -443,7 +445,6 @@ class PhysDepthModule(L.LightningModule):
         except UserError as exc:
             log.warning("no validation set (%s): validation skipped", exc)
             return []
-        from physdepth.data.readers.triplets import collate_samples  # batches ground truth of mixed native sizes
         return torch.utils.data.DataLoader(dataset, batch_size=d.batch_size, num_workers=0,
                                            collate_fn=collate_samples,
                                            generator=_loader_generator(self.cfg.train.seed, 1))
@@ -554,7 +555,6 @@ def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool =
 
     Sets torch's thread count to `train.threads` for the process (0 leaves torch's default):
     at a fixed count, seed and config a CPU run is bit-reproducible (docs/interfaces.md)."""
-    from physdepth.models.checkpoint import save_weights
     try:  # a Config built in Python has not been through the checks of config_from_dict
         config_from_dict(cfg.to_dict())
     except ConfigError as exc:
@@ -567,9 +567,7 @@ def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool =
     if resume:
         # Hardening: refuse a bad / crafted last.ckpt with the safe reader of physdepth.models.checkpoint
         # before config.yaml or logs/ are written (Lightning would fail later, with a traceback).
-        from physdepth.models.checkpoint import check_resume_checkpoint
         check_resume_checkpoint(last, cfg)
-    from physdepth.training.reproducibility import apply_threads
     apply_threads(cfg.train.threads)  # before any weight exists: init and training share it
     L.seed_everything(cfg.train.seed, workers=True, verbose=False)
     (run_dir / "config.yaml").write_text(cfg.to_yaml())

@@ -26,6 +26,14 @@ from torch import nn
 
 from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
+from physdepth.config import ModelConfig
+from physdepth.data.synth.dataset import SyntheticDataset
+from physdepth.evaluation.metrics import depth_metrics
+from physdepth.files.atomic import write_json_atomic
+from physdepth.models.encoders import HierarchicalEncoder
+from physdepth.models.physdepth import PhysDepth
+from physdepth.models.ppm import PhysicalPriorModule
+from physdepth.models.weights import depth_head_state, save_part_weights, timm_state_dict
 
 PRETRAIN_SEED = 7000          # street seed of the pretraining world (the ablation renders seed 1000)
 SILOG_VARIANCE = 0.85         # Eigen's λ: 1 = fully scale-invariant, 0 = plain log L2
@@ -75,7 +83,6 @@ class RedDepthHead(nn.Module):
 
 
 def _datasets(budget: PretrainBudget):
-    from physdepth.data.synth.dataset import SyntheticDataset
     common = dict(condition=budget.condition, height=budget.height, width=budget.width,
                   seed=budget.world_seed, with_sources=False)
     train = SyntheticDataset(split="train", num_samples=budget.steps * budget.batch_size, **common)
@@ -85,7 +92,6 @@ def _datasets(budget: PretrainBudget):
 
 @torch.no_grad()
 def _val_abs_rel(predict, loader) -> float:
-    from physdepth.evaluation.metrics import depth_metrics
     values = []
     for batch in loader:
         pred = predict(batch["image"])
@@ -109,11 +115,6 @@ def pretrain(out: str | Path, model_cfg=None, budget: PretrainBudget | None = No
     """
     from tqdm import tqdm
 
-    from physdepth.config import ModelConfig
-    from physdepth.models.encoders import HierarchicalEncoder
-    from physdepth.models.physdepth import PhysDepth
-    from physdepth.models.ppm import PhysicalPriorModule
-    from physdepth.models.weights import depth_head_state, save_part_weights, timm_state_dict
 
     budget = budget or PretrainBudget()
     cfg = model_cfg or ModelConfig()
@@ -195,7 +196,6 @@ def pretrain(out: str | Path, model_cfg=None, budget: PretrainBudget | None = No
         "day_val_abs_rel_before": before, "day_val_abs_rel_after": after,
         "files": {k: str(v.name) for k, v in files.items()},
     }
-    from physdepth.files.atomic import write_json_atomic
     write_json_atomic(out / "pretrain.json", summary)
     return summary
 

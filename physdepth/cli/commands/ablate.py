@@ -6,6 +6,10 @@ import sys
 from pathlib import Path
 
 from physdepth.errors import UserError
+from physdepth.experiments.ablation import RunsFailed, format_report, run_ablation, select
+from physdepth.experiments import ablation
+from physdepth.files.atomic import atomic_open, check_output_dir, check_output_file
+from physdepth.training.pretrain import pretrained_overrides
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,8 +40,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from physdepth.experiments.ablation import Budget, format_report, run_ablation, select
-    from physdepth.files.atomic import atomic_open, check_output_dir, check_output_file
     check_output_dir(args.out, "--out")  # before any training
     if args.report:
         check_output_file(args.report, "--report")
@@ -50,13 +52,11 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < 0:
         raise UserError(f"--workers {args.workers}: must be 0 or more")
     if args.pretrained:
-        from physdepth.training.pretrain import pretrained_overrides
         pretrained_overrides(args.pretrained)       # refuses a folder that is not one, now
-    budget = Budget(steps=args.steps, height=args.height, width=args.width, seeds=seeds,
+    budget = ablation.Budget(steps=args.steps, height=args.height, width=args.width, seeds=seeds,
                     repeat_tables=tuple(args.repeat.split(",")), pretrained=args.pretrained,
                     val_every=args.val_every, record=args.record, accelerator=args.accelerator,
                     precision=args.precision, workers=args.workers)
-    from physdepth.experiments.ablation import RunsFailed
     try:
         results, failed = run_ablation(args.out, select(args.rows), budget, jobs=args.jobs,
                                        threads=args.threads), None

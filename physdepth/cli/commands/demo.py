@@ -6,6 +6,7 @@ import importlib.util
 import math
 
 from physdepth.errors import UserError
+from physdepth.demo import core
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,8 +39,7 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.session_minutes) and args.session_minutes > 0):
         raise UserError(f"--session-minutes {args.session_minutes}: must be a positive number")
     from physdepth.demo.app import launch
-    from physdepth.demo.core import resolve_models
-    models, notice = resolve_models(args.checkpoint, device=args.device, precision=args.precision)
+    models, notice = core.resolve_models(args.checkpoint, device=args.device, precision=args.precision)
     print(f"physdepth demo: {', '.join(m.label for m in models)} on http://{args.host}:{args.port}/ (Ctrl+C stops)")
     if notice:
         print(notice.replace("**", "").replace("`", ""))

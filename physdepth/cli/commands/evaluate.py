@@ -6,6 +6,9 @@ import argparse
 from physdepth.cli.options import (add_protocol_arguments, build_protocol, import_callable, input_size,
                                    open_dataset)
 from physdepth.errors import UserError
+from physdepth.evaluation.evaluate import evaluate, format_table
+from physdepth.files.atomic import check_output_file, write_json_atomic
+from physdepth.runtime import load as runtime_load
 
 
 
@@ -21,12 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from physdepth.evaluation.evaluate import evaluate, format_table
-    from physdepth.runtime.load import load
-    from physdepth.files.atomic import write_json_atomic
 
     if args.json:   # before the (long) evaluation: a path that can never be written is refused now
-        from physdepth.files.atomic import check_output_file
         check_output_file(args.json, "--json")
     if args.batch_size < 1:
         raise UserError(f"--batch-size must be >= 1, got {args.batch_size}")
@@ -38,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     if args.model:
         predictor = import_callable(args.model)
     else:
-        predictor = load(args.checkpoint)
+        predictor = runtime_load.load(args.checkpoint)
     if dataset is None:
         dataset = open_dataset(args, input_size(args, [predictor]))
     protocol = build_protocol(args, getattr(dataset, "dataset", dataset))

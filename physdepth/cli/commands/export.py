@@ -9,6 +9,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from physdepth.errors import UserError
+from physdepth.export import onnx as onnx_export
+from physdepth.export.quantize import quantize_onnx
+from physdepth.files.atomic import check_output_file
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -62,8 +65,6 @@ def elapsed_bar(desc: str, enabled: bool = True) -> Iterator[None]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from physdepth.export.onnx import export_onnx
-    from physdepth.files.atomic import check_output_file
     check_output_file(args.out, "--out")  # before loading and tracing the model
     for flag in ("height", "width"):
         value = getattr(args, flag)
@@ -87,7 +88,6 @@ def run(args: argparse.Namespace) -> int:
         if ignored:
             raise UserError(f"{' '.join(ignored)}: an existing .onnx keeps its own size and graph "
                             "(export again from the checkpoint to change them)")
-        from physdepth.export.quantize import quantize_onnx
         with elapsed_bar(f"quantizing {source.name} ({args.quantize}: calibration, parity check)",
                          not args.no_progress):
             report = quantize_onnx(source, args.out, mode=args.quantize,
@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         steps = "trace, ONNX export, parity check" + (f", {args.quantize} calibration" if args.quantize else "")
         with elapsed_bar(f"exporting {source} to {Path(args.out).name} ({steps})", not args.no_progress):
-            report = export_onnx(args.checkpoint, args.out, args.height, args.width,
+            report = onnx_export.export_onnx(args.checkpoint, args.out, args.height, args.width,
                                  dynamic=not args.static, opset=args.opset,
                                  optimize=not args.no_optimize, quantize=args.quantize,
                                  calibration_frames=args.calibration_frames)

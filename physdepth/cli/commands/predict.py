@@ -15,6 +15,13 @@ import numpy as np
 
 from physdepth.geometry import intrinsics_from_fov
 from physdepth.errors import DataError, UserError
+from physdepth.files.atomic import (check_no_symlink_escape, check_output_dir, non_regular_kind,
+                                    write_atomic)
+from physdepth.files.depthmaps import colorize_depth, save_depth_outputs, save_png
+from physdepth.files.images import read_photo
+from physdepth.files.video import DepthVideoWriter, probe_video
+from physdepth.files import video as video_files
+from physdepth.runtime import load as runtime_load
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +70,6 @@ def _folder_frames(path: Path, files: list[Path], skipped: list[str], prefix: st
     """(output stem, RGB uint8) for each readable image in a folder; an unreadable one is skipped
     with a warning and its message appended to `skipped` (one bad file must not stop a long run).
     `prefix` / `stems`: the names `_plan` chose (default: the folder's and the files' names)."""
-    from physdepth.files.images import read_photo
     prefix = _safe_name(path, folder=True) if prefix is None else prefix
     stems = _unique_stems(files) if stems is None else stems
     for f, stem in zip(files, stems):
@@ -79,8 +85,6 @@ def _folder_frames(path: Path, files: list[Path], skipped: list[str], prefix: st
 def _frames(inputs: list[str], every: int, skipped: list[str] | None = None) -> Iterator[tuple[str, np.ndarray]]:
     """(output stem, RGB uint8 frame) for every image and video frame, in order (kept for
     callers that want one flat stream; `run` walks the inputs one by one)."""
-    from physdepth.files.video import iter_video
-    from physdepth.files.images import read_photo
     skipped = [] if skipped is None else skipped
     for item in inputs:
         path = Path(item)
@@ -89,7 +93,7 @@ def _frames(inputs: list[str], every: int, skipped: list[str] | None = None) -> 
         elif path.suffix.lower() in VIDEO_EXTS:
             if not path.is_file():
                 raise UserError(f"{path}: video not found")
-            for index, rgb in iter_video(path, every):
+            for index, rgb in video_files.iter_video(path, every):
                 yield f"{_safe_name(path)}/{index:06d}", rgb
         elif path.is_file():
             yield _safe_name(path), read_photo(path)
@@ -129,7 +133,6 @@ def _intrinsics(args: argparse.Namespace, h: int, w: int) -> np.ndarray:
 
 def _check_out(out: Path) -> None:
     """Refuse an --out that is an existing file, lies under one, or cannot be written."""
-    from physdepth.files.atomic import check_output_dir
     check_output_dir(out, "--out")
 
 
@@ -232,7 +235,6 @@ def _staging_dir(out: Path) -> Path:
 def _check_targets(out: Path, rels: Iterable[Path]) -> None:
     """Every output path must stay under --out and land on a regular file (or nothing): a
     folder, device or FIFO in the way, or a file where a subfolder goes, is refused."""
-    from physdepth.files.atomic import check_no_symlink_escape, non_regular_kind
     root = os.path.abspath(out)
     for rel in rels:
         target = out / rel
@@ -287,8 +289,6 @@ class _Writer:
         return [(depth[i, 0].float().numpy(), None) for i in range(len(batch))]
 
     def save(self, stem: str, rgb: np.ndarray, depth: np.ndarray, d_r: np.ndarray | None) -> None:
-        from physdepth.files.depthmaps import colorize_depth, save_depth_outputs, save_png
-        from physdepth.files.atomic import write_atomic
         K = _intrinsics(self.args, *depth.shape) if self.args.ply else None
         self.K_used = K if K is not None else self.K_used
         save_depth_outputs(self.out / stem, depth, rgb, K)
@@ -309,9 +309,6 @@ class _Writer:
 
 
 def run(args: argparse.Namespace) -> int:
-    from physdepth.runtime.load import load
-    from physdepth.files.video import probe_video
-    from physdepth.files.images import read_photo
     if args.every < 1:
         raise UserError(f"--every {args.every}: must be at least 1")
     if args.batch_size < 1:
@@ -325,7 +322,7 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"{item}: input not found")
     plan = _plan(args.inputs)
     _check_targets(out, _planned_targets(plan))
-    predictor = load(args.checkpoint, device=args.device, precision=args.precision,
+    predictor = runtime_load.load(args.checkpoint, device=args.device, precision=args.precision,
                      runtime=args.runtime)
     if args.save_physics and not getattr(predictor, "has_physics", False):
         raise UserError(f"--save-physics: model {predictor.name} has no Physical Prior Module, so no "
@@ -371,8 +368,6 @@ def _run_inputs(args: argparse.Namespace, predictor, plan: list[_Input], videos:
     written (path relative to the output folder, frame count)."""
     from tqdm import tqdm
 
-    from physdepth.files.video import DepthVideoWriter, iter_video
-    from physdepth.files.images import read_photo
     writer = _Writer(args, predictor, stage)
     skipped: list[str] = []
     mp4s: list[tuple[Path, int]] = []
@@ -387,7 +382,7 @@ def _run_inputs(args: argparse.Namespace, predictor, plan: list[_Input], videos:
         elif entry.kind == "video":
             info = videos[entry.item]
             total = math.ceil(info.frames / args.every) if info.frames else None
-            frames = ((f"{entry.name}/{i:06d}", rgb) for i, rgb in iter_video(path, args.every))
+            frames = ((f"{entry.name}/{i:06d}", rgb) for i, rgb in video_files.iter_video(path, args.every))
             video = None
             if args.video_out != "none":
                 rel = Path(f"{entry.name}_depth.mp4")

@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import argparse
+from physdepth.config import Config, DEFAULT_PRESET, apply_preset
+from physdepth.files.atomic import check_output_dir
+from physdepth.training.pretrain import PretrainBudget, pretrained_overrides
+from physdepth.training import pretrain as pretraining
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `physdepth pretrain`."""
-    from physdepth.config import DEFAULT_PRESET
-    from physdepth.training.pretrain import PretrainBudget
     d = PretrainBudget()
     parser.add_argument("--out", required=True, help="output folder for the weight files")
     parser.add_argument("--preset", default=DEFAULT_PRESET,
@@ -25,20 +27,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from physdepth.config import Config, apply_preset
-    from physdepth.files.atomic import check_output_dir
-    from physdepth.training.pretrain import PretrainBudget, pretrain
     check_output_dir(args.out, "--out")
     cfg = apply_preset(Config(), args.preset)
     budget = PretrainBudget(steps=args.steps, height=args.height, width=args.width,
                             batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                             world_seed=args.world_seed)
-    summary = pretrain(args.out, cfg.model, budget, progress=not args.no_progress)
+    summary = pretraining.pretrain(args.out, cfg.model, budget, progress=not args.no_progress)
     b, a = summary["day_val_abs_rel_before"], summary["day_val_abs_rel_after"]
     print(f"pretrained {args.steps} steps in {summary['wall_seconds']:.0f} s "
           f"({summary['cpu_seconds']:.0f} CPU s): day val abs_rel base {b['base']:.3f} → {a['base']:.3f}, "
           f"PPM (red) {b['ppm']:.3f} → {a['ppm']:.3f}")
-    from physdepth.training.pretrain import pretrained_overrides
     print("start a run from it with: " + " ".join(pretrained_overrides(args.out)))
     print(f"wrote {', '.join(summary['files'].values())} and pretrain.json to {args.out}/")
     return 0

@@ -9,6 +9,11 @@ from typing import Any
 
 from physdepth.cli.options import add_protocol_arguments, build_protocol, import_callable, input_size, open_dataset
 from physdepth.errors import UserError
+from physdepth.evaluation.study import (DEFAULT_BETAS, attenuation_study, format_study,
+                                        parse_airlight, parse_betas, plot_study)
+from physdepth.files.atomic import (atomic_path, check_output_dir, check_regular_target,
+                                    write_json_atomic)
+from physdepth.runtime import load as runtime_load
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,10 +49,9 @@ def _unique(name: str, taken: dict) -> str:
 
 def load_models(args: argparse.Namespace) -> dict[str, Any]:
     """Every --checkpoint, --onnx and --model, by a unique display name."""
-    from physdepth.runtime.load import load
     models: dict[str, Any] = {}
     for path in [*args.checkpoint, *args.onnx]:
-        pred = load(path)
+        pred = runtime_load.load(path)
         models[_unique(str(getattr(pred, "name", None) or Path(path).stem), models)] = pred
     for spec in args.model:
         fn = import_callable(spec)
@@ -60,10 +64,6 @@ def load_models(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from physdepth.files.atomic import atomic_path, check_output_dir, write_json_atomic
-    from physdepth.evaluation.study import (DEFAULT_BETAS, attenuation_study, format_study, parse_airlight,
-                         parse_betas, plot_study)
-    from physdepth.files.atomic import check_regular_target
     check_output_dir(args.out, "--out")  # before any model loads
     for name in ("study.json", "study.png"):  # os.replace would swap a device / FIFO for a file
         check_regular_target(Path(args.out) / name, "--out")

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 from physdepth.data.synth.dataset import CONDITION_NAMES, write_synthetic
+from physdepth.files.atomic import check_output_dir
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,7 +26,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Render and write; prints where the data went. User errors raise UserError."""
-    from physdepth.files.atomic import check_output_dir
     check_output_dir(args.out, "--out")  # before any rendering
     root = write_synthetic(args.out, condition=args.condition, sequences=args.sequences,
                            frames=args.frames, width=args.width, height=args.height, seed=args.seed,

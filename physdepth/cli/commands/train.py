@@ -9,6 +9,15 @@ from typing import Any
 
 from physdepth.config import Config, ConfigError, apply_overrides, apply_preset, load_config
 from physdepth.errors import UserError
+from physdepth.data.registry import default_protocol, parse_spec
+from physdepth.data import registry
+from physdepth.data.synth.cache import resolve_cache_dir
+from physdepth.evaluation.evaluate import Protocol, evaluate, format_table
+from physdepth.files.atomic import check_output_dir, write_json_atomic
+from physdepth.files.depthmaps import colorize_depth, save_png
+from physdepth.models.encoders import fetch_hub_weights
+from physdepth.runtime import load as runtime_load
+from physdepth.training.reproducibility import run_record
 
 log = logging.getLogger(__name__)
 
@@ -71,27 +80,22 @@ def validate(cfg: Config) -> None:
         raise UserError(f"train.lr={t.lr}: must be positive")
     if t.threads < 0:
         raise UserError(f"train.threads={t.threads}: must be 0 (torch's default) or positive")
-    from physdepth.data.registry import parse_spec
     parse_spec(d.spec)
 
 
 def run(args: argparse.Namespace) -> int:
-    from physdepth.files.atomic import check_output_dir
     started = time.monotonic()
     cfg = config_from_args(args)
     run_dir = check_output_dir(args.out, "--out")
     # model.*_weights=timm: download once (or find in the cache) now, so that offline without a
     # cache the run is refused before its folder is written.
-    from physdepth.models.encoders import fetch_hub_weights
     fetch_hub_weights(cfg.model)
     from physdepth.training.module import fit  # after the cheap checks: importing Lightning takes seconds
     ckpts = run_dir / "checkpoints"
     if not args.resume and ckpts.is_dir() and any(ckpts.iterdir()):
         raise UserError(f"{run_dir}: already holds checkpoints; pass --resume to continue it or choose another --out")
     # Open the training data first: a bad dataset is refused before anything is written.
-    from physdepth.data.registry import build_dataset
-    from physdepth.data.synth.cache import resolve_cache_dir
-    build_dataset(cfg.data.spec, "train", cfg.data.height, cfg.data.width, with_sources=True,
+    registry.build_dataset(cfg.data.spec, "train", cfg.data.height, cfg.data.width, with_sources=True,
                   num_samples=cfg.data.train_samples, seed=cfg.train.seed,
                   cache_dir=resolve_cache_dir(cfg.data.cache_dir), cache_max_gb=cfg.data.cache_max_gb)
     print(f"physdepth train: preset {cfg.model.preset}, data {cfg.data.spec}, "
@@ -151,19 +155,13 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
     """
     import numpy as np
 
-    from physdepth.data.registry import build_dataset, default_protocol
-    from physdepth.data.synth.cache import resolve_cache_dir
-    from physdepth.evaluation.evaluate import Protocol, evaluate, format_table
-    from physdepth.runtime.load import load
-    from physdepth.files.atomic import write_json_atomic
-    from physdepth.files.depthmaps import colorize_depth, save_png
 
-    predictor = load(run_dir)
+    predictor = runtime_load.load(run_dir)
     proto_kwargs = default_protocol(cfg.data.spec)
     proto_kwargs.setdefault("max_depth", cfg.train.eval_max_depth)
     protocol = Protocol(split="test", **proto_kwargs)
     try:
-        dataset = build_dataset(cfg.data.spec, "test", cfg.data.height, cfg.data.width,
+        dataset = registry.build_dataset(cfg.data.spec, "test", cfg.data.height, cfg.data.width,
                                 with_sources=False, num_samples=cfg.data.test_samples,
                                 seed=cfg.train.seed, cache_dir=resolve_cache_dir(cfg.data.cache_dir),
                                 cache_max_gb=cfg.data.cache_max_gb)
@@ -177,7 +175,6 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
     if selected is not None:
         summary["selected"] = selected
     if record is not None:
-        from physdepth.training.reproducibility import run_record
         summary["run"] = run_record(cfg.to_dict(), threads=record["threads"], train_s=record["train_s"],
                                     total_s=time.monotonic() - record["started"],
                                     resumed=record["resumed"], global_step=record["global_step"])

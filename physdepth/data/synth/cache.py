@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from physdepth.errors import UserError
+from physdepth.data.synth import render as synth_render
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +94,6 @@ def check_max_gb(value: Any, what: str = "data.cache_max_gb") -> float:
 @functools.lru_cache(maxsize=1)
 def world_version() -> str:
     """``v<WORLD_VERSION>-<12 hex digits>``: the cache folder of this world (see module doc)."""
-    from physdepth.data.synth import render as synth_render
     digest = hashlib.sha256()
     here = Path(__file__).parent
     for name in _RENDER_CODE:
