@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import logging
 import sys
 
@@ -27,23 +28,31 @@ COMMANDS = {
 }
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, dict]:
+    """The parser of every shipped subcommand, and the modules loaded: only ``command``'s
+    (``None``: all of them). Each command module imports what its work needs (torch, timm, ...),
+    so loading one module, not ten, keeps `physdepth <command>` and `physdepth --help` quick."""
     parser = argparse.ArgumentParser(prog="physdepth", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=_version())
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     modules = {}
     for name, help_text in COMMANDS.items():
-        try:
-            module = importlib.import_module(f"physdepth.cli.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name and exc.name.endswith(f"commands.{name}"):
-                continue  # a command not shipped in this build
-            raise
+        module_name = f"physdepth.cli.commands.{name}"
+        if importlib.util.find_spec(module_name) is None:
+            continue  # a command not shipped in this build
         p = sub.add_parser(name, help=help_text, description=help_text)
-        module.add_arguments(p)
-        modules[name] = module
+        if command is None or name == command:
+            # Lazy on purpose: a command's module (and its libraries) only when it runs.
+            module = importlib.import_module(module_name)
+            module.add_arguments(p)
+            modules[name] = module
     return parser, modules
+
+
+def _chosen(argv: list[str]) -> str | None:
+    """The subcommand named on the command line: its first word that is one."""
+    return next((word for word in argv if word in COMMANDS), None)
 
 
 def _version() -> str:
@@ -52,7 +61,7 @@ def _version() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser, modules = build_parser()
+    parser, modules = build_parser(_chosen(argv) or "")
     # `physdepth` alone prints the help and exits 0 (like git / pip): a bare command never starts
     # a long training by surprise; `physdepth train` is the main job.
     if not argv:

@@ -24,6 +24,7 @@ import numpy as np
 from physdepth.errors import UserError
 from physdepth.demo import core
 from physdepth.demo.core import DemoModel, Source
+from physdepth.demo.guard import UploadGuard
 
 try:   # at module level so that handlers' `gr.Request` annotations resolve (gradio reads them)
     import gradio as gr
@@ -255,7 +256,6 @@ def launch(models: list[DemoModel], notice: str = "", host: str = "127.0.0.1", p
     from starlette.middleware import Middleware
     from gradio.utils import get_upload_folder
 
-    from physdepth.demo.guard import UploadGuard
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     if max_queue < 1:
         raise UserError(f"--max-queue {max_queue}: must be at least 1")

@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--max-queue {args.max_queue}: must be at least 1")
     if not (math.isfinite(args.session_minutes) and args.session_minutes > 0):
         raise UserError(f"--session-minutes {args.session_minutes}: must be a positive number")
-    from physdepth.demo.app import launch
+    from physdepth.demo.app import launch  # lazy: Gradio (the demo extra) only when the demo starts
     models, notice = core.resolve_models(args.checkpoint, device=args.device, precision=args.precision)
     print(f"physdepth demo: {', '.join(m.label for m in models)} on http://{args.host}:{args.port}/ (Ctrl+C stops)")
     if notice:

@@ -90,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
     # model.*_weights=timm: download once (or find in the cache) now, so that offline without a
     # cache the run is refused before its folder is written.
     fetch_hub_weights(cfg.model)
-    from physdepth.training.module import fit  # after the cheap checks: importing Lightning takes seconds
+    # Lazy on purpose: after the cheap checks, as importing Lightning takes seconds.
+    from physdepth.training.module import NonFiniteLossError, fit
     ckpts = run_dir / "checkpoints"
     if not args.resume and ckpts.is_dir() and any(ckpts.iterdir()):
         raise UserError(f"{run_dir}: already holds checkpoints; pass --resume to continue it or choose another --out")
@@ -101,7 +102,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"physdepth train: preset {cfg.model.preset}, data {cfg.data.spec}, "
           f"{cfg.data.width}x{cfg.data.height}, batch {cfg.data.batch_size}, {cfg.train.max_steps} steps "
           f"→ {run_dir}")
-    from physdepth.training.module import NonFiniteLossError
     fit_start = time.monotonic()
     try:
         weights = fit(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
