@@ -9,8 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from physdepth.errors import UserError
 from physdepth.data import registry
+from physdepth.errors import UserError
 from physdepth.evaluation.evaluate import Protocol
 
 DEFAULT_SIZE = (192, 640)  # only when neither the model nor the options give an input size

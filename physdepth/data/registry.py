@@ -5,9 +5,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from physdepth.constants import MAX_DEPTH
-from physdepth.errors import UserError
 from physdepth.config import ConfigError, _BoundedLoader, excerpt
+from physdepth.constants import MAX_DEPTH
 from physdepth.data.readers.folder import FolderDataset
 from physdepth.data.readers.kitti import KittiDataset
 from physdepth.data.readers.nuscenes import NuScenesDataset
@@ -15,6 +14,7 @@ from physdepth.data.readers.robotcar import RobotCarDataset
 from physdepth.data.readers.triplets import number
 from physdepth.data.synth.cache import DEFAULT_MAX_GB
 from physdepth.data.synth.dataset import SyntheticDataset
+from physdepth.errors import UserError
 
 KINDS = ("synth", "folder", "kitti", "robotcar", "nuscenes")
 

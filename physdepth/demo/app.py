@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from physdepth.errors import UserError
 from physdepth.demo import core
 from physdepth.demo.core import DemoModel, Source
 from physdepth.demo.guard import UploadGuard
+from physdepth.errors import UserError
 
 try:   # at module level so that handlers' `gr.Request` annotations resolve (gradio reads them)
     import gradio as gr

@@ -22,16 +22,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physdepth.constants import MAX_DEPTH
-from physdepth.geometry import intrinsics_from_fov
-from physdepth.errors import DataError, UserError
 from physdepth.config import Config
+from physdepth.constants import MAX_DEPTH
 from physdepth.data.synth.dataset import render_sequence
+from physdepth.errors import DataError, UserError
 from physdepth.evaluation.metrics import depth_metrics
-from physdepth.files.depthmaps import save_depth_outputs
 from physdepth.files import images as image_files
-from physdepth.files.video import DepthVideoWriter, probe_video, to_browser_mp4
 from physdepth.files import video as video_files
+from physdepth.files.depthmaps import save_depth_outputs
+from physdepth.files.video import DepthVideoWriter, probe_video, to_browser_mp4
+from physdepth.geometry import intrinsics_from_fov
 from physdepth.models.physdepth import PhysDepth, model_config
 from physdepth.physics.attenuation import attenuate
 from physdepth.runtime import load as runtime_load

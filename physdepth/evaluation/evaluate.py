@@ -17,9 +17,9 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from physdepth.constants import MAX_DEPTH
+from physdepth.data.readers.triplets import collate_samples
 from physdepth.errors import UserError
 from physdepth.evaluation.metrics import CROPS, METRIC_NAMES, depth_metrics_many
-from physdepth.data.readers.triplets import collate_samples
 
 PredictFn = Callable[[torch.Tensor], Any]
 

@@ -22,8 +22,8 @@ import torch.nn.functional as F
 from physdepth.errors import UserError
 from physdepth.evaluation.evaluate import PredictFn, Protocol, as_loader, run_predictor
 from physdepth.evaluation.metrics import valid_mask
-from physdepth.physics.attenuation import DEFAULT_AIRLIGHT, airlight_tensor, attenuate, fill_holes
 from physdepth.files.atomic import save_figure_atomic
+from physdepth.physics.attenuation import DEFAULT_AIRLIGHT, airlight_tensor, attenuate, fill_holes
 
 DEFAULT_BETAS: tuple[float, ...] = tuple(round(0.005 * i, 12) for i in range(11))  # 0 … 0.05
 CONSTANT_TOL = 1e-6  # an error range (max − min AbsRel over β) below this counts as constant

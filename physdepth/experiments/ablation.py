@@ -20,17 +20,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from physdepth.errors import UserError
-from physdepth.experiments.seeds import mean_std
-from physdepth.training.reproducibility import git_state
 from physdepth.data.readers.folder import FolderDataset
 from physdepth.data.synth.dataset import write_synthetic
+from physdepth.errors import UserError
 from physdepth.evaluation.evaluate import Protocol, evaluate
 from physdepth.evaluation.study import DEFAULT_BETAS, attenuation_study
+from physdepth.experiments.seeds import mean_std
 from physdepth.files.atomic import write_json_atomic
 from physdepth.physics.dark_channel import DarkChannelPrior
 from physdepth.runtime import load as runtime_load
 from physdepth.training.pretrain import pretrained_overrides
+from physdepth.training.reproducibility import git_state
 
 PHYSDEPTH = ["model.use_ppm=true", "loss.rca=1.0"]
 BASE = ["model.use_ppm=false", "loss.rca=0"]
@@ -147,6 +147,8 @@ def _rows() -> list[Row]:
 
 
 ROWS = _rows()
+
+
 @dataclass
 class Budget:
     """The equal training budget of every row."""

@@ -25,10 +25,10 @@ from physdepth.config import Config
 from physdepth.constants import STRIDE
 from physdepth.errors import UserError
 from physdepth.export.quantize import QUANT_MODES, QuantizeReport, quantize_onnx
-from physdepth.runtime.onnxruntime import (INPUT_NAME, META_CONFIG, META_DYNAMIC, META_METRIC, META_NAME,
-                                          META_SIZE, OUTPUT_NAME, SessionRunner)
 from physdepth.models.checkpoint import load_model
 from physdepth.models.reparam import fold_reparameterizable, has_reparameterizable
+from physdepth.runtime.onnxruntime import (INPUT_NAME, META_CONFIG, META_DYNAMIC, META_METRIC, META_NAME,
+                                          META_SIZE, OUTPUT_NAME, SessionRunner)
 
 log = logging.getLogger(__name__)
 

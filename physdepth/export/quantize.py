@@ -37,9 +37,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from physdepth.data.synth.dataset import render_sequence
 from physdepth.errors import UserError
 from physdepth.runtime.onnxruntime import INPUT_NAME, META_QUANT, META_SIZE, SessionRunner
-from physdepth.data.synth.dataset import render_sequence
 
 INT8_MAX_MEDIAN_REL = 0.02      # the bound: median |int8 - fp32| / fp32 depth on held-out frames
 QUANT_MODES = ("int8",)

@@ -12,8 +12,8 @@ import numpy as np
 
 from physdepth.errors import UserError
 from physdepth.files import images
-from physdepth.files.depthmaps import colorize_fixed, inverse_depth_range
 from physdepth.files.atomic import check_regular_target
+from physdepth.files.depthmaps import colorize_fixed, inverse_depth_range
 
 VIDEO_MODES = ("side-by-side", "depth", "none")
 def side_by_side(rgb: np.ndarray, depth_rgb: np.ndarray) -> np.ndarray:

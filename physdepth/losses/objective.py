@@ -11,8 +11,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from physdepth.constants import MAX_DEPTH
 from physdepth.config import LossConfig
+from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
 from physdepth.geometry import pose_vec_to_matrix, warp
 from physdepth.losses.photometric import photometric_loss, reprojection_error, select_channels

@@ -6,8 +6,8 @@ from typing import Any
 
 import torch
 
-from physdepth.physics.attenuation import rca_depth
 from physdepth.models.encoders import crop_to
+from physdepth.physics.attenuation import rca_depth
 from physdepth.physics.dark_channel import rca_airlight
 
 

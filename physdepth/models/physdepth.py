@@ -7,15 +7,15 @@ from typing import Any
 import torch
 from torch import nn
 
-from physdepth.constants import RCA_G, STRIDE
 from physdepth.config import DEFAULT_PRESET, PRESETS, ModelConfig
+from physdepth.constants import RCA_G, STRIDE
 from physdepth.errors import UserError
 from physdepth.models.decoder import AttentionBlock, DepthDecoder, init_depth_head
 from physdepth.models.encoders import UniDepthNeck, build_encoder, crop_to, pad_to_multiple
-from physdepth.models.weights import load_depth_head_weights
 from physdepth.models.output import DepthOutput, attach_physics
 from physdepth.models.pose import PoseNet
 from physdepth.models.ppm import PhysicalPriorModule, channel_indices
+from physdepth.models.weights import load_depth_head_weights
 from physdepth.rng import seeded
 
 

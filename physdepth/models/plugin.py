@@ -29,10 +29,10 @@ from physdepth.constants import MAX_DEPTH, RCA_G, STRIDE
 from physdepth.errors import UserError
 from physdepth.models.decoder import init_depth_head
 from physdepth.models.encoders import crop_to, pad_to_multiple
+from physdepth.models.hosts import build_host
 from physdepth.models.output import DepthOutput, attach_physics
 from physdepth.models.pose import PoseNet
 from physdepth.models.ppm import PhysicalPriorModule
-from physdepth.models.hosts import build_host
 from physdepth.rng import seeded
 
 MODES = ("fusion", "refine")

@@ -16,21 +16,21 @@ import lightning as L
 import torch
 
 from physdepth.config import Config, ConfigError, TrainConfig, config_from_dict
-from physdepth.data.registry import default_protocol
-from physdepth.data import registry
-from physdepth.data.sampler import ResumableSampler
 from physdepth.constants import CONFIG_KEY
-from physdepth.errors import UserError
-from physdepth.signals import keep_fatal_signal_handlers
-from physdepth.losses.objective import compute_losses, loss_config_at
-from physdepth.models.build import build_model
+from physdepth.data import registry
 from physdepth.data.readers.triplets import collate_samples
+from physdepth.data.registry import default_protocol
+from physdepth.data.sampler import ResumableSampler
 from physdepth.data.synth.cache import resolve_cache_dir
 from physdepth.data.transforms import hflip_batch
+from physdepth.errors import UserError
 from physdepth.evaluation.metrics import depth_metrics
+from physdepth.losses.objective import compute_losses, loss_config_at
+from physdepth.models.build import build_model
 from physdepth.models.checkpoint import check_resume_checkpoint, save_weights
 from physdepth.physics import attenuation
 from physdepth.rng import stream_generator
+from physdepth.signals import keep_fatal_signal_handlers
 from physdepth.training.reproducibility import apply_threads
 
 log = logging.getLogger(__name__)

@@ -24,10 +24,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from physdepth.constants import MAX_DEPTH
-from physdepth.errors import UserError
 from physdepth.config import ModelConfig
+from physdepth.constants import MAX_DEPTH
 from physdepth.data.synth.dataset import SyntheticDataset
+from physdepth.errors import UserError
 from physdepth.evaluation.metrics import depth_metrics
 from physdepth.files.atomic import write_json_atomic
 from physdepth.models.encoders import HierarchicalEncoder

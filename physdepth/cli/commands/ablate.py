@@ -6,8 +6,8 @@ import sys
 from pathlib import Path
 
 from physdepth.errors import UserError
-from physdepth.experiments.ablation import RunsFailed, format_report, run_ablation, select
 from physdepth.experiments import ablation
+from physdepth.experiments.ablation import RunsFailed, format_report, run_ablation, select
 from physdepth.files.atomic import atomic_open, check_output_dir, check_output_file
 from physdepth.training.pretrain import pretrained_overrides
 

@@ -5,8 +5,8 @@ import argparse
 import importlib.util
 import math
 
-from physdepth.errors import UserError
 from physdepth.demo import core
+from physdepth.errors import UserError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -13,14 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from physdepth.geometry import intrinsics_from_fov
 from physdepth.errors import DataError, UserError
+from physdepth.files import video as video_files
 from physdepth.files.atomic import (check_no_symlink_escape, check_output_dir, non_regular_kind,
                                     write_atomic)
 from physdepth.files.depthmaps import colorize_depth, save_depth_outputs, save_png
 from physdepth.files.images import read_photo
 from physdepth.files.video import DepthVideoWriter, probe_video
-from physdepth.files import video as video_files
+from physdepth.geometry import intrinsics_from_fov
 from physdepth.runtime import load as runtime_load
 
 log = logging.getLogger(__name__)

@@ -4,8 +4,8 @@ from __future__ import annotations
 import argparse
 from physdepth.config import Config, DEFAULT_PRESET, apply_preset
 from physdepth.files.atomic import check_output_dir
-from physdepth.training.pretrain import PretrainBudget, pretrained_overrides
 from physdepth.training import pretrain as pretraining
+from physdepth.training.pretrain import PretrainBudget, pretrained_overrides
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -8,10 +8,10 @@ from pathlib import Path
 from typing import Any
 
 from physdepth.config import Config, ConfigError, apply_overrides, apply_preset, load_config
-from physdepth.errors import UserError
-from physdepth.data.registry import default_protocol, parse_spec
 from physdepth.data import registry
+from physdepth.data.registry import default_protocol, parse_spec
 from physdepth.data.synth.cache import resolve_cache_dir
+from physdepth.errors import UserError
 from physdepth.evaluation.evaluate import Protocol, evaluate, format_table
 from physdepth.files.atomic import check_output_dir, write_json_atomic
 from physdepth.files.depthmaps import colorize_depth, save_png

@@ -22,12 +22,12 @@ import torch
 from PIL import Image
 
 from physdepth.config import excerpt, show
-from physdepth.files.atomic import write_atomic
-from physdepth.errors import DataError
-from physdepth.data.sample import clean_depth, make_sample
-from physdepth.files.images import load_rgb
-from physdepth.data.transforms import resize_with_K
 from physdepth.data.readers.triplets import check_names
+from physdepth.data.sample import clean_depth, make_sample
+from physdepth.data.transforms import resize_with_K
+from physdepth.errors import DataError
+from physdepth.files.atomic import write_atomic
+from physdepth.files.images import load_rgb
 
 log = logging.getLogger(__name__)
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")

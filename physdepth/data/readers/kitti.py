@@ -29,14 +29,14 @@ from typing import Any
 
 import numpy as np
 
-from physdepth.constants import MAX_DEPTH
 from physdepth.config import excerpt, show
-from physdepth.errors import DataError
-from physdepth.files.safe_pickle import NPY_ERRORS, load_npz_array
+from physdepth.constants import MAX_DEPTH
 from physdepth.data.readers.folder import read_depth_png
-from physdepth.data.sample import clean_depth
 from physdepth.data.readers.triplets import (Entry, Line, TripletDataset, check_K, check_split, is_static, number, parse_size,
                        read_lines)
+from physdepth.data.sample import clean_depth
+from physdepth.errors import DataError
+from physdepth.files.safe_pickle import NPY_ERRORS, load_npz_array
 
 SIDES = {"l": "image_02", "r": "image_03", "2": "image_02", "3": "image_03"}
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")

@@ -35,11 +35,11 @@ from typing import Any
 
 import numpy as np
 
-from physdepth.constants import MAX_DEPTH
 from physdepth.config import show
-from physdepth.errors import DataError, UserError
+from physdepth.constants import MAX_DEPTH
 from physdepth.data.readers.triplets import (Entry, Line, TripletDataset, check_K, check_split, is_static, load_npy,
                        neighbour_triplets, number, parse_size, read_lines)
+from physdepth.errors import DataError, UserError
 
 NATIVE_SIZE = (1600, 900)
 MAX_DEPTHS = (40.0, 50.0, 60.0, 80.0)

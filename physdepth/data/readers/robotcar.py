@@ -29,9 +29,9 @@ from typing import Any
 import numpy as np
 
 from physdepth.config import excerpt, show
-from physdepth.errors import DataError
 from physdepth.data.readers.triplets import (Entry, Line, TripletDataset, check_K, check_split, is_static, load_npy,
                        neighbour_triplets, number, parse_size, read_chunks)
+from physdepth.errors import DataError
 
 NIGHT_SCENE = "2014-12-16-18-44-24"
 DAY_SCENE = "2014-12-09-13-21-02"

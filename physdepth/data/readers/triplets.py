@@ -23,10 +23,10 @@ import numpy as np
 import torch
 
 from physdepth.config import excerpt, show
-from physdepth.errors import DataError
 from physdepth.data.sample import clean_depth, make_sample
-from physdepth.files.images import load_rgb
 from physdepth.data.transforms import center_crop_box, crop_intrinsics, resize_with_K, scale_intrinsics
+from physdepth.errors import DataError
+from physdepth.files.images import load_rgb
 
 log = logging.getLogger(__name__)
 

@@ -42,8 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from physdepth.errors import UserError
 from physdepth.data.synth import render as synth_render
+from physdepth.errors import UserError
 
 log = logging.getLogger(__name__)
 

@@ -25,13 +25,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physdepth.errors import UserError
 from physdepth.data.readers.folder import write_calib, write_frame, write_sequence_meta, write_split
-from physdepth.data.synth.cache import DEFAULT_MAX_GB, RenderCache, RenderedSample
 from physdepth.data.sample import make_sample
+from physdepth.data.synth.cache import DEFAULT_MAX_GB, RenderCache, RenderedSample
 from physdepth.data.synth.render import (CONDITIONS, Condition, get_condition, glare, rain_streaks, sensor, shade,
                            splat_emitters)
 from physdepth.data.synth.scene import Street, cast_rays, intrinsics, make_street, make_trajectory
+from physdepth.errors import UserError
 
 log = logging.getLogger(__name__)
 

@@ -18,9 +18,9 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from physdepth.errors import UserError
 from physdepth.data.synth.scene import (CAR, CURB, FACADE, GROUND_Y, POLE, ROAD, SIDEWALK, SKY, Hits,
                           Street)
+from physdepth.errors import UserError
 
 # The synthetic world's version: bump it whenever a change makes any rendered sample differ
 # (scene, shading, sensor, sampling). The on-disk render cache (physdepth/data/synth/cache.py)
