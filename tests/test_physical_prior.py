@@ -324,7 +324,7 @@ def test_pretrain_writes_weights_that_load_into_base_and_ppm(tmp_path) -> None:
         assert head and not any(k.startswith(head + ".") for k in file), name
     # The PPM fusion starts at zero: PhysDepth from the start predicts what the base does.
     x = torch.rand(1, 3, 32, 64)
-    torch.testing.assert_close(physdepth.evaluation()(x).depth, base.eval()(x).depth, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(physdepth.eval()(x).depth, base.eval()(x).depth, rtol=1e-4, atol=1e-4)
 
 
 def _save_run(tmp_path, overrides: list[str]):

@@ -129,8 +129,7 @@ class _PhysicalOutputs(nn.Module):
         self.ppm = ppm if ppm is not None else PhysicalPriorModule()
         self.pose_net = pose_net if pose_net is not None else PoseNet()
         self.min_depth, self.max_depth = min_depth, max_depth
-        self.rca_form: str = "exp"
-        self.rca_g: float = RCA_G
+        self.rca_form, self.rca_g = rca_form, rca_g
 
     def _fill_ppm(self, out: DepthOutput, ppm: Any, image: torch.Tensor) -> DepthOutput:
         return attach_physics(out, ppm, image, self.ppm.index, self.rca_form, self.rca_g,
