@@ -3,9 +3,10 @@
 The exported graph takes images (B,3,H,W) float32 in [0,1] and returns depth (B,1,H,W) in
 metres, nothing else. The physdepth config, the input size and the metric flag are stored in the
 model's ``metadata_props`` so that `physdepth.load("model.onnx")` gives a Predictor-like object
-usable by `predict`, `evaluate` and `study` (physdepth.runtime.onnxruntime). ``export_onnx(..., quantize="int8")`` writes an int8
-file instead (physdepth.export.quantize); ``physdepth.load(path, runtime="openvino")`` runs either file
-with OpenVINO (physdepth.runtime.openvino).
+usable by `predict`, `evaluate` and `study` (physdepth.runtime.onnxruntime).
+``export_onnx(..., quantize="int8")`` writes an int8 file instead (physdepth.export.quantize);
+``physdepth.load(path, runtime="openvino")`` runs either file with OpenVINO
+(physdepth.runtime.openvino).
 """
 from __future__ import annotations
 
