@@ -3,23 +3,23 @@
     python bench/bench_study.py [--levels 11] [--images 8] [--height 96 --width 320] [--repeats 3]
 
 The predictor is a small convnet (a stand-in for a depth network: the study's own work —
-attenuating, resizing, scoring — is what is measured against the model's). Issue 5 asks that a
-study of N levels cost about N evaluation passes, not more. Prints a table and writes
+attenuating, resizing, scoring — is what is measured against the model's). The aim: a study of N
+levels costs about N evaluation passes, not more. Prints a table and writes
 bench/results/study.json.
 """
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
 import torch
 from torch import nn
 
-from physdepth.eval import Protocol, evaluate
-from physdepth.io import write_json_atomic
-from physdepth.study import attenuation_study
+from physdepth.training.reproducibility import cpu_model
+from physdepth.evaluation import Protocol, evaluate
+from physdepth.files.atomic import write_json_atomic
+from physdepth.evaluation.study import attenuation_study
 
 
 class SmallConvNet(nn.Module):
@@ -110,7 +110,7 @@ def main() -> None:
     write_json_atomic(args.out, {
         "benchmark": "attenuation study cost vs N evaluation passes",
         "config": vars(args), "torch": torch.__version__,
-        "machine": platform.processor() or platform.machine(),
+        "machine": cpu_model(),
         "seconds_median": med, "seconds_all": runs,
         "n_eval_passes_seconds": n_evals,
         "ratio_batched_vs_n_passes": med["study batched"] / n_evals,

@@ -1,4 +1,4 @@
-"""μ fixed or learnable: the paired comparison that decides it (issue 14, item 1).
+"""μ fixed or learnable: the paired comparison that decides it.
 
 Detached, μ cannot move the depth: "PhysDepth (detached)" and "PhysDepth mu fixed (detached)"
 train the same depth network from the same start and seed, so their depth scores should agree
@@ -17,7 +17,7 @@ import argparse
 import json
 from pathlib import Path
 
-from physdepth.io import write_json_atomic
+from physdepth.files.atomic import write_json_atomic
 
 ROOT = Path(__file__).resolve().parent / "results"
 

@@ -13,6 +13,8 @@ from typing import Any, get_type_hints
 
 import yaml
 
+from physdepth.constants import MAX_DEPTH, RCA_G
+
 
 class ConfigError(ValueError):
     """A configuration value or file is wrong (the message names it)."""
@@ -83,9 +85,9 @@ class ModelConfig:
     pose_translation_scale: float = 1.0        # translation output scale, metres (rotation: 0.01)
     pose_init_forward: float = 0.5             # untrained pose: this many metres straight ahead
     host: str = ""                             # "" = PhysDepth's own base; "resnet18" = Monodepth2-style host
-    plugin_mode: str = "fusion"                # with a host and use_ppm: fusion | refine (physdepth.plugin)
+    plugin_mode: str = "fusion"                # with a host and use_ppm: fusion | refine (physdepth.models.plugin)
     min_depth: float = 0.1                     # depth = 1/(alpha*sigmoid + beta)
-    max_depth: float = 80.0
+    max_depth: float = MAX_DEPTH
     init_depth: float | None = 10.0            # untrained depth (m); None: sigmoid(0) ~ 2*min_depth
 
 
@@ -104,7 +106,7 @@ class LossConfig:
     # (Monodepth2 lets their border-padded values compete: False keeps that behaviour).
     mask_out_of_view: bool = False
     rca_form: str = "exp"                      # exp | linear | quadratic
-    g: float = 1.3938
+    g: float = RCA_G
     rca_detach_target: bool = True
     # From this training step on, RCA's gradient also reaches the depth (d_ES attached), at
     # weight rca_attach_weight (None: loss.rca). -1: never (rca_detach_target alone decides).
@@ -127,11 +129,11 @@ class DataConfig:
     train_samples: int = 4000                  # synthetic: samples per epoch
     val_samples: int = 64
     test_samples: int = 64
-    augment_attenuation: bool = False          # Model B of tab:blds_ablation
+    augment_attenuation: bool = False          # Model B of the paper's study ablation
     augment_max_beta: float = 0.05
     flip: bool = True                          # training: mirror half the samples left-right (K follows)
     # Synthetic data: rendered samples kept on disk and read back by later epochs and runs
-    # (physdepth/data/render_cache.py). None: $PHYSDEPTH_CACHE_DIR, else $XDG_CACHE_HOME or
+    # (physdepth/data/synth/cache.py). None: $PHYSDEPTH_CACHE_DIR, else $XDG_CACHE_HOME or
     # ~/.cache, /physdepth/render; "": no cache. `physdepth cache info | clear`.
     cache_dir: str | None = None
     cache_max_gb: float = 2.0                  # the cache's bound; least recently used files go first
@@ -161,10 +163,10 @@ class TrainConfig:
     strategy: str = "auto"
     num_nodes: int = 1
     max_nonfinite: int = 5                     # stop after this many non-finite losses in a row
-    eval_max_depth: float = 80.0
+    eval_max_depth: float = MAX_DEPTH
     predictions_to_write: int = 4
-    # Convergence (issue "Training that converges"): the LR schedule, an EMA of the weights and
-    # which weights model.safetensors holds (physdepth.train.lr_factor, docs/interfaces.md).
+    # Convergence: the LR schedule, an EMA of the weights and
+    # which weights model.safetensors holds (physdepth.training.module.lr_factor, docs/interfaces.md).
     # The defaults keep the behaviour of earlier runs (constant LR, no EMA, the last step's
     # weights) until an experiment picks new ones from val numbers.
     schedule: str = "constant"                 # constant | step | cosine, over train.max_steps
@@ -195,7 +197,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # where a ViT-tiny did not: tiny is a ResNet-18 pyramid. vit-tiny keeps the ViT path.
     "tiny": dict(encoder="resnet18", neck_dim=192, ppm_encoder="convnext_atto",
                  decoder_channels=[16, 24, 48, 64, 96]),
-    # The default (issue 16): 0.44x a Monodepth2 ResNet-18 at 192x640 B=1 on one CPU thread,
+    # The default, chosen for speed: 0.44x a Monodepth2 ResNet-18 at 192x640 B=1 on one CPU thread,
     # PPM share 20 % (bench/results/candidates.json), night accuracy judged against tiny's in
     # the speed table (bench/results/accuracy_latency.json).
     "lite": dict(encoder="mobilenetv4_conv_small", neck_dim=192, ppm_encoder="convnext_atto",

@@ -1,4 +1,4 @@
-"""Host depth models the Physical Prior Module plugs into (shared/SPEC.md §4).
+"""Host depth models the Physical Prior Module plugs into.
 
 ``Monodepth2ResNet18`` is the classic self-supervised baseline: a ResNet-18 pyramid encoder
 (timm ``resnet18``, ``features_only``: strides 2, 4, 8, 16, 32 with 64, 64, 128, 256, 512
@@ -7,7 +7,7 @@ nearest upsampling x2, concatenation of the encoder skip, a 3x3 conv + ELU; refl
 sigmoid disparity heads at 4 scales). Disparity logits map to depth with the project's convention
 (``physdepth.models.decoder.logits_to_depth``: depth = 1 / (alpha*sigmoid + beta)).
 
-It implements the *fusion* protocol of ``physdepth.plugin.FusionHost``: ``encode`` / ``decode``
+It implements the *fusion* protocol of ``physdepth.models.plugin.FusionHost``: ``encode`` / ``decode``
 with optional extra skip features keyed by stride, ``extra_skip_strides`` and
 ``enable_extra_skips``. Extra features are concatenated after the map (and encoder skip) of their
 stride, so enabling them widens the first convolution of the stage that consumes that stride.
@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from physdepth.constants import MAX_DEPTH
 from physdepth.errors import UserError
 from physdepth.models.decoder import depth_range_constants, logits_to_depth
 from physdepth.models.encoders import create_timm, crop_to, pad_to_multiple
@@ -89,7 +90,7 @@ class Monodepth2Decoder(nn.Module):
     def __init__(self, enc_channels: tuple[int, ...] = RESNET18_CHANNELS,
                  extra_channels: dict[int, int] | None = None,
                  channels: tuple[int, ...] = MONODEPTH2_DECODER, num_scales: int = 4,
-                 min_depth: float = 0.1, max_depth: float = 80.0) -> None:
+                 min_depth: float = 0.1, max_depth: float = MAX_DEPTH) -> None:
         super().__init__()
         if len(enc_channels) != 5 or len(channels) != 5:
             raise UserError(f"Monodepth2 decoder: need 5 encoder and 5 decoder widths, got "
@@ -167,7 +168,7 @@ class Monodepth2Decoder(nn.Module):
 
 
 class Monodepth2ResNet18(nn.Module):
-    """Monodepth2-style ResNet-18 depth network; a fusion host for ``physdepth.plugin``.
+    """Monodepth2-style ResNet-18 depth network; a fusion host for ``physdepth.models.plugin``.
 
     Args:
         min_depth, max_depth: depth range (depth = 1 / (alpha*sigmoid + beta)).
@@ -184,7 +185,7 @@ class Monodepth2ResNet18(nn.Module):
 
     extra_skip_strides: tuple[int, ...] = RESNET_STRIDES
 
-    def __init__(self, min_depth: float = 0.1, max_depth: float = 80.0, num_scales: int = 4,
+    def __init__(self, min_depth: float = 0.1, max_depth: float = MAX_DEPTH, num_scales: int = 4,
                  pretrained_weights: str | None = None,
                  extra_channels: dict[int, int] | None = None) -> None:
         super().__init__()
@@ -236,7 +237,7 @@ class Monodepth2ResNet18(nn.Module):
 HOSTS = {"resnet18": Monodepth2ResNet18}
 
 
-def build_host(name: str, min_depth: float = 0.1, max_depth: float = 80.0, num_scales: int = 4,
+def build_host(name: str, min_depth: float = 0.1, max_depth: float = MAX_DEPTH, num_scales: int = 4,
                weights: str | None = None) -> nn.Module:
     """A shipped host model by name (``resnet18``); unknown names -> UserError."""
     if name not in HOSTS:
