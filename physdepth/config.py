@@ -111,6 +111,19 @@ class LossConfig:
     # Detached first, d_R can learn before it pulls on the depth.
     rca_attach_after: int = -1
     rca_attach_weight: float | None = None
+    # (beyond the paper) Once attached, weight RCA's pull on d_ES per image by how far d_R agrees
+    # with d_ES (losses.objective.rca_term). none: one attached term as above (the PPM's part
+    # then also at rca_attach_weight) | open: split, the PPM part stays detached at loss.rca and
+    # ungated, the depth part at rca_attach_weight, gate 1 | spearman: as open, the depth part of
+    # each image times clamp((rho - rca_gate_min) / (1 - rca_gate_min), 0, 1), rho the Spearman
+    # rank correlation of d_R and d_ES over RCA-valid pixels (no gradient). No effect while d_ES
+    # is never attached.
+    rca_gate: str = "none"
+    rca_gate_min: float = 0.5                  # rho at or below which the spearman gate is shut, in [-1, 1)
+    # Attached RCA compares d_ES with d_R times median(d_ES / d_R) per image (detached), so it
+    # pulls on the depth's shape, not on the scale the velocity loss sets. The detached (PPM)
+    # part is never aligned: μ keeps learning the metric scale from d_ES.
+    rca_scale_invariant: bool = False
     rca_fidelity: float = 0.0                  # weight of |f(R) - R| (keeps f(R) a radiance)
     rca_normalise: bool = True
 
@@ -129,6 +142,14 @@ class DataConfig:
     test_samples: int = 64
     augment_attenuation: bool = False          # Model B of tab:blds_ablation
     augment_max_beta: float = 0.05
+    # Model B's attenuation: depth from the network's own detached prediction ("model"; a user
+    # with real video has no ground truth, and self-supervised training must not see it) or
+    # from the ground truth ("gt": the runs recorded before the fix, kept reachable to rerun them).
+    augment_depth: str = "model"
+    # Model B's airlight A: "estimate" per frame (physics.estimate_airlight, the bright haze of a
+    # fog frame; the paper's 0.1 on a night frame, physics.is_night) | "dark": the study's fixed
+    # 0.1 on every frame (the runs recorded before the fix).
+    augment_airlight: str = "estimate"
     flip: bool = True                          # training: mirror half the samples left-right (K follows)
     # Synthetic data: rendered samples kept on disk and read back by later epochs and runs
     # (physdepth/data/render_cache.py). None: $PHYSDEPTH_CACHE_DIR, else $XDG_CACHE_HOME or
@@ -302,6 +323,9 @@ _SIZE_BOUNDS: dict[tuple[str, str], tuple[int, int]] = {
 _CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("TrainConfig", "schedule"): ("constant", "step", "cosine"),
     ("TrainConfig", "select"): ("last", "best", "ema"),
+    ("LossConfig", "rca_gate"): ("none", "open", "spearman"),
+    ("DataConfig", "augment_depth"): ("model", "gt"),
+    ("DataConfig", "augment_airlight"): ("estimate", "dark"),
 }
 # (section class, field) -> (test, what the message says the value must be)
 _RANGES: dict[tuple[str, str], tuple[Any, str]] = {
@@ -309,6 +333,8 @@ _RANGES: dict[tuple[str, str], tuple[Any, str]] = {
     ("TrainConfig", "lr_final_ratio"): (lambda v: 0 <= v <= 1, "a fraction of train.lr in [0, 1]"),
     # 1 would freeze the average at the initial weights
     ("TrainConfig", "ema_decay"): (lambda v: 0 <= v < 1, "in [0, 1) (0: no EMA)"),
+    # 1 would leave the gate shut at every rho (the ramp divides by 1 - rca_gate_min)
+    ("LossConfig", "rca_gate_min"): (lambda v: -1 <= v < 1, "a rank correlation in [-1, 1)"),
 }
 
 

@@ -15,7 +15,7 @@ from physdepth.config import LossConfig
 from physdepth.errors import UserError
 from physdepth.geometry import pose_vec_to_matrix, warp
 from physdepth.losses.photometric import photometric_loss, reprojection_error, select_channels
-from physdepth.losses.rca import rca_loss, rca_valid
+from physdepth.losses.rca import rca_depth_loss, rca_gate, rca_loss, rca_loss_aligned, rca_valid
 from physdepth.losses.smoothness import smoothness_loss
 from physdepth.losses.velocity import velocity_loss
 
@@ -109,11 +109,48 @@ def smoothness_term(image: torch.Tensor, disparities: list[torch.Tensor]) -> tor
 
 def loss_config_at(cfg: LossConfig, step: int) -> LossConfig:
     """The loss settings in force at training step ``step``: from ``cfg.rca_attach_after`` on
-    (when >= 0) the RCA term reaches the depth, at ``cfg.rca_attach_weight`` (default ``cfg.rca``)."""
+    (when >= 0) the RCA term reaches the depth, at ``cfg.rca_attach_weight`` (default ``cfg.rca``).
+    With ``cfg.rca_gate`` other than none only d_ES is attached; the weights are split in
+    :func:`rca_term`."""
     if cfg.rca_attach_after < 0 or step < cfg.rca_attach_after or cfg.rca <= 0:
         return cfg
+    if cfg.rca_gate != "none":
+        # Split attach: loss.rca stays the PPM part's weight, rca_term gives the attach weight
+        # to the (gated) depth part.
+        return dataclasses.replace(cfg, rca_detach_target=False)
     weight = cfg.rca if cfg.rca_attach_weight is None else float(cfg.rca_attach_weight)
     return dataclasses.replace(cfg, rca_detach_target=False, rca=weight)
+
+
+def rca_term(d_r: torch.Tensor, d_es: torch.Tensor, valid: torch.Tensor, cfg: LossConfig,
+             max_depth: float = 80.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The weighted RCA term and its logged values, in one of three modes.
+
+    * detached (``cfg.rca_detach_target``): w_rca · L(d_R, sg(d_ES)), RCA trains the PPM only.
+    * attached, ``rca_gate=none``: w_rca · L(d_R, d_ES), one term pulling on both (as before;
+      with ``rca_scale_invariant`` d_R is median-aligned to d_ES first).
+    * attached, ``rca_gate=open|spearman`` (split): w_rca · L(d_R, sg(d_ES)), ungated, trains the
+      PPM as during the warm-up, plus w_attach · Σ_i gate_i · L_i(sg(d_R), d_ES) pulling on the
+      depth only where d_R agrees with it (losses.rca.rca_gate; w_attach =
+      ``rca_attach_weight``, else w_rca).
+    """
+    normalise = cfg.rca_normalise
+    if cfg.rca_detach_target or cfg.rca_gate == "none":
+        if not cfg.rca_detach_target and cfg.rca_scale_invariant:
+            value = rca_loss_aligned(d_r, d_es, valid, max_depth=max_depth, normalise=normalise)
+        else:
+            value = rca_loss(d_r, d_es, valid, max_depth=max_depth,
+                             detach_target=cfg.rca_detach_target, normalise=normalise)
+        return cfg.rca * value, {"rca": value.detach()}
+    ppm = rca_loss(d_r, d_es, valid, max_depth=max_depth, detach_target=True, normalise=normalise)
+    gate, rho = rca_gate(d_r, d_es, valid, cfg.rca_gate, cfg.rca_gate_min)
+    depth = rca_depth_loss(d_r, d_es, valid, gate, max_depth=max_depth, normalise=normalise,
+                           scale_invariant=cfg.rca_scale_invariant)
+    w_attach = cfg.rca if cfg.rca_attach_weight is None else float(cfg.rca_attach_weight)
+    terms = {"rca": ppm.detach(), "rca_depth": depth.detach(), "rca_gate": gate.mean()}
+    if rho is not None and bool(torch.isfinite(rho).any()):
+        terms["rca_spearman"] = rho.nanmean()
+    return cfg.rca * ppm + w_attach * depth, terms
 
 
 def compute_losses(batch: dict, output: Any, axisangle: torch.Tensor | None,
@@ -160,10 +197,9 @@ def compute_losses(batch: dict, output: Any, axisangle: torch.Tensor | None,
     if cfg.rca > 0 and d_r is not None:
         f_r = _full(getattr(output, "f_r", None))
         valid = rca_valid(_full(d_r), f_r, max_depth)
-        value = rca_loss(_full(d_r), _full(output.depth), valid, max_depth=max_depth,
-                         detach_target=cfg.rca_detach_target, normalise=cfg.rca_normalise)
-        weighted.append(cfg.rca * value)
-        terms["rca"] = value.detach()
+        value, extra = rca_term(_full(d_r), _full(output.depth), valid, cfg, max_depth)
+        weighted.append(value)
+        terms.update(extra)
         terms["rca_valid_fraction"] = valid.float().mean().detach()
         red = getattr(output, "red", None)
         if cfg.rca_fidelity > 0 and f_r is not None and red is not None:
