@@ -94,3 +94,14 @@ class DarkChannelPrior:
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         return dark_channel_depth(images.float().clamp(0, 1))
+
+
+@torch.no_grad()
+def scene_airlight(image: torch.Tensor, night_mean: float = NIGHT_MEAN) -> torch.Tensor:
+    """The airlight (B,3,1,1) of an RGB frame (B,3,H,W) in [0, 1], for adding haze to it (Model B):
+    the frame's own estimate (:func:`estimate_airlight`: the bright haze of a fog frame), and on a
+    night frame (:func:`is_night`) the paper's NIGHT_AIRLIGHT, as the brightest dark-channel
+    pixels there are lamps, not the air."""
+    a = estimate_airlight(image)
+    night = is_night(image, night_mean).view(-1, 1, 1, 1)
+    return torch.where(night, torch.full_like(a, NIGHT_AIRLIGHT), a)

@@ -151,26 +151,46 @@ class PhysDepthModule(L.LightningModule):
 
     def _network_input(self, batch: dict) -> torch.Tensor:
         """Model B of tab:blds_ablation: the depth network sees the target frame through
-        thickened air (beta ~ U[0, max]); the photometric loss still compares clean frames."""
+        thickened air (beta ~ U[0, max]); the photometric loss still compares clean frames.
+
+        The depth that thickens the air is the network's own, detached (``data.augment_depth=
+        model``): self-supervised training has no ground truth to lean on (real video has none),
+        so the augmentation must not use it. The airlight is the frame's own (``data.
+        augment_airlight=estimate``: bright in fog, 0.1 at night). ``gt`` / ``dark`` reproduce
+        the runs recorded before (ground-truth depth where there is one, A = 0.1 everywhere)."""
         image = batch["image"]
         if not self.cfg.data.augment_attenuation:
             return image
-        from .study import attenuate
+        from .study import DEFAULT_AIRLIGHT, attenuate
         with torch.no_grad():
-            depth = batch["depth"]
-            if isinstance(depth, (list, tuple)):  # native GT sizes that differ (collate_samples)
-                depth = torch.cat([_resize_nearest(d[None], image.shape[-2:]) for d in depth])
+            if self.cfg.data.augment_depth == "gt":
+                depth = self._gt_depth_or_own(batch, image)
             else:
-                depth = _resize_nearest(depth, image.shape[-2:])
-            has_gt = batch["has_depth"].view(-1, 1, 1, 1)
-            if not bool(has_gt.all()):
-                own = self.model(image).depth.detach()
-                depth = torch.where(has_gt, depth, own)
+                depth = self.model(image).depth.detach()
+            if self.cfg.data.augment_airlight == "estimate":
+                from .physics import scene_airlight
+                airlights = scene_airlight(image.float().clamp(0, 1)).flatten(1).tolist()
+            else:
+                airlights = [DEFAULT_AIRLIGHT] * image.shape[0]
             beta = torch.rand(image.shape[0], generator=self.stream("attenuation"))
             beta = beta.mul(self.cfg.data.augment_max_beta).tolist()
             holes = self.hole_depth()
-            return torch.stack([attenuate(img, d, b, max_depth=holes)
-                                for img, d, b in zip(image, depth, beta)]).clamp(0, 1)
+            return torch.stack([attenuate(img, d, b, airlight=a, max_depth=holes)
+                                for img, d, b, a in zip(image, depth, beta, airlights)]).clamp(0, 1)
+
+    def _gt_depth_or_own(self, batch: dict, image: torch.Tensor) -> torch.Tensor:
+        """``data.augment_depth=gt`` (the records before the fix): the ground truth at the image
+        size where a frame has one, the network's own detached depth where it has none."""
+        depth = batch["depth"]
+        if isinstance(depth, (list, tuple)):  # native GT sizes that differ (collate_samples)
+            depth = torch.cat([_resize_nearest(d[None], image.shape[-2:]) for d in depth])
+        else:
+            depth = _resize_nearest(depth, image.shape[-2:])
+        has_gt = batch["has_depth"].view(-1, 1, 1, 1)
+        if not bool(has_gt.all()):
+            own = self.model(image).depth.detach()
+            depth = torch.where(has_gt, depth, own)
+        return depth
 
     def hole_depth(self) -> float:
         """Depth Model B's attenuation gives to holes in the ground truth (sky, beyond the sensor):

@@ -755,6 +755,35 @@ def test_rca_attach_weight_is_the_rca_weight_once_attached():
     assert unset["loss"].item() == pytest.approx(1.0 * term, rel=1e-6)
 
 
+@covers("loss.rca_gate", "loss.rca_gate_min")
+def test_rca_gate_weights_the_attached_depth_pull_by_rank_agreement():
+    case = _rca_case()          # d_R and d_ES independent: rho near 0
+    _, out = case
+    attach = dict(RCA_ONLY, rca_attach_after=0, rca_attach_weight=1.0)
+    plain = _depth_grad(case, loss_config_at(LossConfig(**attach), 0))
+    opened = _depth_grad(case, loss_config_at(LossConfig(**attach, rca_gate="open"), 0))
+    torch.testing.assert_close(opened, plain)
+    shut = _depth_grad(case, loss_config_at(LossConfig(**attach, rca_gate="spearman"), 0))    # min 0.5
+    assert shut is None or bool((shut == 0).all())
+    low = _depth_grad(case, loss_config_at(LossConfig(**attach, rca_gate="spearman", rca_gate_min=-1.0), 0))
+    from physdepth.losses.rca import spearman_per_image
+    rho = spearman_per_image(out.d_r, out.depth).item()
+    torch.testing.assert_close(low, plain * (rho + 1) / 2)
+
+
+@covers("loss.rca_scale_invariant")
+def test_rca_scale_invariant_compares_the_attached_depth_with_a_median_aligned_d_r():
+    case = _rca_case()
+    _, out = case
+    attached = dict(RCA_ONLY, rca_detach_target=False)
+    plain = _rca(case, LossConfig(**attached))["terms"]["rca"]
+    aligned = _rca(case, LossConfig(**attached, rca_scale_invariant=True))["terms"]["rca"]
+    ratio = (out.depth / out.d_r).detach().flatten().median()
+    want = (((out.d_r * ratio - out.depth) / 80.0) ** 2).mean()
+    torch.testing.assert_close(aligned, want.detach())
+    assert not torch.isclose(aligned, plain)
+
+
 @covers("loss.rca_fidelity")
 def test_rca_fidelity_adds_the_weighted_distance_of_f_of_r_from_r():
     case = _rca_case()
@@ -873,23 +902,62 @@ def _network_input(module, batch: dict) -> torch.Tensor:
     return module._network_input(batch)
 
 
+# The attenuation of the records before Model B's fix (ground-truth depth, A = 0.1), whose draws
+# _attenuated reproduces; the defaults (own depth, the frame's airlight) are shown further down.
+OLD_MODEL_B = ("data.augment_depth=gt", "data.augment_airlight=dark")
+
+
 @covers("data.augment_attenuation")
 def test_augment_attenuation_shows_the_network_a_hazier_frame(base_lit, batch):
     assert _network_input(base_lit, batch) is batch["image"]
-    got = _network_input(lit("data.augment_attenuation=true"), batch)
+    got = _network_input(lit("data.augment_attenuation=true", *OLD_MODEL_B), batch)
     assert torch.equal(got, _attenuated(batch, 0.05))
     assert (got - batch["image"]).abs().mean() > 1e-2
 
 
 @covers("data.augment_max_beta")
 def test_augment_max_beta_scales_the_attenuation(batch):
-    module = lit("data.augment_attenuation=true", "data.augment_max_beta=0.5")
+    module = lit("data.augment_attenuation=true", "data.augment_max_beta=0.5", *OLD_MODEL_B)
     got = _network_input(module, batch)
     assert torch.equal(got, _attenuated(batch, 0.5))
     weak = _attenuated(batch, 0.05)
     assert (got - batch["image"]).abs().mean() > 2 * (weak - batch["image"]).abs().mean()
     clear = _network_input(lit("data.augment_attenuation=true", "data.augment_max_beta=0.0"), batch)
     torch.testing.assert_close(clear, batch["image"])
+
+
+@covers("data.augment_depth")
+def test_augment_depth_model_thickens_the_air_with_the_networks_own_depth(batch):
+    module = lit("data.augment_attenuation=true", "data.augment_airlight=dark")
+    with torch.no_grad():
+        own = module.model(batch["image"]).depth
+    from physdepth.rng import stream_generator
+    beta = torch.rand(1, generator=stream_generator(0, "attenuation", 0, 0)).mul(0.05).tolist()
+    want = torch.stack([attenuate_like_study(img, d, b) for img, d, b in zip(batch["image"], own, beta)])
+    assert torch.equal(_network_input(module, batch), want.clamp(0, 1))
+    gt = lit("data.augment_attenuation=true", *OLD_MODEL_B)
+    assert torch.equal(_network_input(gt, batch), _attenuated(batch, 0.05))
+    assert not torch.equal(want.clamp(0, 1), _attenuated(batch, 0.05))
+
+
+def attenuate_like_study(img, depth, beta, airlight=(0.1, 0.1, 0.1)):
+    from physdepth.study import attenuate
+    return attenuate(img, depth, beta, airlight=airlight, max_depth=80.0)
+
+
+@covers("data.augment_airlight")
+def test_augment_airlight_estimate_uses_the_frames_own_airlight(batch):
+    from physdepth.physics import scene_airlight
+    hazy = lit("data.augment_attenuation=true", "data.augment_max_beta=1000")
+    dark = lit("data.augment_attenuation=true", "data.augment_max_beta=1000", "data.augment_airlight=dark")
+    # air thick enough to hide the scene: the network sees the airlight (night frame here: 0.1
+    # either way, so a fog-bright frame is made by brightening the night one)
+    bright = {**batch, "image": (batch["image"] * 0.3 + 0.7)}
+    a = scene_airlight(bright["image"])
+    assert (a > 0.5).all()
+    torch.testing.assert_close(_network_input(hazy, bright), a.expand_as(bright["image"]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(_network_input(dark, bright), torch.full_like(bright["image"], 0.1),
+                               atol=1e-4, rtol=0)
 
 
 @covers("data.flip")
