@@ -32,6 +32,27 @@ AUGMENT = ["data.augment_attenuation=true"]
 # Splits every row of the physics table is scored on: a night-trained model scored in fog
 # measures transfer to air it was not trained in.
 TRANSFER_CONDITIONS = ("night", "fog", "night-fog")
+# Tables whose rows are scored on every TRANSFER_CONDITIONS split, not only their own.
+TRANSFER_TABLES = ("physics", "decide2")
+# Model B as fixed (issue 29): the network's own detached depth, the frame's own airlight.
+AUGMENT_FIXED = [*AUGMENT, "data.augment_depth=model", "data.augment_airlight=estimate"]
+# The next experiment (issue 29): does a gated attach let RCA help the depth where the plain
+# attach hurt it (night val 0.603 attached against 0.354 detached)? The ungated split attach is
+# its control: it differs from the gated row by the gate alone (rca_gate=none would also cut the
+# PPM's RCA weight to the attach weight).
+ATTACH_500 = [*DETACHED, "model.fr_head=trunk", "loss.rca_attach_after=500", "loss.rca_attach_weight=0.1"]
+DECIDE2: tuple[tuple[str, list[str]], ...] = (
+    ("base", BASE),
+    ("+PPM (no RCA)", ["model.use_ppm=true", "loss.rca=0"]),
+    ("PhysDepth (trunk f(R); detached)", [*DETACHED, "model.fr_head=trunk"]),
+    ("PhysDepth (trunk f(R); attached)", [*ATTACHED, "model.fr_head=trunk"]),
+    ("PhysDepth attached from step 500 at weight 0.1 (gate open)", [*ATTACH_500, "loss.rca_gate=open"]),
+    ("PhysDepth gated attach (Spearman; from step 500 at weight 0.1)",
+     [*ATTACH_500, "loss.rca_gate=spearman", "loss.rca_gate_min=0.5"]),
+    ("PhysDepth (local f(R); detached)", [*DETACHED, "model.fr_head=local"]),
+    ("Model B (fixed: own depth and airlight)", [*BASE, *AUGMENT_FIXED]),
+    ("PhysDepth (trunk f(R); detached) + augment (fixed)", [*DETACHED, "model.fr_head=trunk", *AUGMENT_FIXED]),
+)
 
 
 @dataclass(frozen=True)
@@ -99,6 +120,9 @@ def _rows() -> list[Row]:
         # d_R learns detached first (fog: 0.40 at 1000 steps), then pulls gently on the depth.
         add("physics", "PhysDepth attached from step 500 at weight 0.1",
             [*DETACHED, "loss.rca_attach_after=500", "loss.rca_attach_weight=0.1"], cond)
+    for label, ov in DECIDE2:
+        for cond in ("night", "fog"):
+            add("decide2", label, ov, cond)
     for cond in ("night", "fog"):
         add("main", "base", BASE, cond)
         add("main", "+PPM", ["model.use_ppm=true", "loss.rca=0"], cond)
@@ -253,8 +277,8 @@ def train_command(row: Row, seed: int, data_root: Path, run_dir: Path, budget: B
 def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: Budget, threads: int) -> dict:
     """Train one row in a subprocess (its own torch threads), then score it; returns its result.
 
-    ``data_root`` is the row's condition folder, or {condition: folder} for rows of the physics
-    table, which are also scored on the other conditions' test splits. A result already in
+    ``data_root`` is the row's condition folder, or {condition: folder} for rows of the
+    TRANSFER_TABLES, which are also scored on the other conditions' test splits. A result already in
     ``run_dir`` or in the budget's record folder is returned without training."""
     roots = data_root if isinstance(data_root, dict) else {row.condition: data_root}
     data_root = roots[row.condition]
@@ -277,7 +301,7 @@ def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: 
     # the config it wrote at the start to the weights it wrote at the end.
     train_s = (time.time() - t0 if trained_here else
                (run_dir / "model.safetensors").stat().st_mtime - (run_dir / "config.yaml").stat().st_mtime)
-    transfer = {c: r for c, r in roots.items() if c != row.condition} if row.table == "physics" else {}
+    transfer = {c: r for c, r in roots.items() if c != row.condition} if row.table in TRANSFER_TABLES else {}
     result = {"row": row.key, "table": row.table, "label": row.label, "condition": row.condition,
               "seed": seed, "overrides": list(row.overrides), "scratch": row.scratch,
               "pretrained": bool(start_overrides(row, budget)), "train_seconds": round(train_s, 1),
@@ -382,7 +406,7 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
     threads (default: the cores shared out); returns all results."""
     out = Path(out)
     conditions = sorted({r.condition for r in rows}
-                        | (set(TRANSFER_CONDITIONS) if any(r.table == "physics" for r in rows) else set()))
+                        | (set(TRANSFER_CONDITIONS) if any(r.table in TRANSFER_TABLES for r in rows) else set()))
     roots = {c: prepare_data(out, c, budget) for c in conditions}
     tasks = []
     for row in rows:
@@ -399,7 +423,7 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
     def one(task):
         row, seed = task
         t = time.time()
-        root = roots if row.table == "physics" else roots[row.condition]
+        root = roots if row.table in TRANSFER_TABLES else roots[row.condition]
         run_dir = _row_dir(out, row, seed)
         try:
             res = run_row(row, seed, root, run_dir, budget, threads)
@@ -448,6 +472,7 @@ class RunsFailed(RuntimeError):
 
 TABLE_TITLES = {
     "physics": "The experiment that decides (issue 14): from the day-pretrained start unless marked scratch",
+    "decide2": "The next experiment (issue 29): gated attach, fixed Model B; pretrained start, transfer-scored",
     "base_channel": "Base model alone fed one channel set (tab:abl_channel_RobotCar_Night_baseline)",
     "main": "Base vs +PPM vs +PPM+RCA (tab:OxforRobot-Night abl)",
     "channel": "PPM input channel (tab:abl_channel); reference row: R = PhysDepth in the main table",
@@ -462,7 +487,8 @@ TABLE_TITLES = {
 
 
 # The row each table's other rows are compared with on the same seed.
-TABLE_REFERENCE = {"main": "base", "plugin": "ResNet-18 host alone", "physics": "base", "speed": "tiny"}
+TABLE_REFERENCE = {"main": "base", "plugin": "ResNet-18 host alone", "physics": "base", "decide2": "base",
+                   "speed": "tiny"}
 
 
 def _stat(values: list[float]) -> str:

@@ -76,8 +76,11 @@ def ablated(tmp_path_factory):
 
 def test_every_paper_table_has_rows_and_rows_differ() -> None:
     tables = {r.table for r in ROWS}
-    assert tables == {"physics", "main", "channel", "base_channel", "attenuation", "fr", "mu_lambda",
-                      "g", "blds", "plugin", "speed"}
+    assert tables == {"physics", "decide2", "main", "channel", "base_channel", "attenuation", "fr",
+                      "mu_lambda", "g", "blds", "plugin", "speed"}
+    decide2 = [r for r in ROWS if r.table == "decide2"]
+    assert {r.condition for r in decide2} == {"night", "fog"} and len(decide2) == 2 * 9
+    assert not any(r.scratch for r in decide2)
     mu_lambda = {r.label: r.overrides for r in ROWS if r.table == "mu_lambda"}
     assert any("model.mu_mode=fixed" in o and not any("lambda_mode" in x for x in o) for o in mu_lambda.values())
     assert any("model.lambda_mode=pixel" in o and not any("mu_mode" in x for x in o) for o in mu_lambda.values())
@@ -91,7 +94,8 @@ def test_every_paper_table_has_rows_and_rows_differ() -> None:
     assert [r.key for r in select(",".join(keys[:3]))] == keys[:3]
     # No two rows of one experiment train the same thing (the physics and speed tables repeat
     # some of the paper tables' settings at their own budget, the physics one from another start).
-    overrides = [(r.table if r.table in ("physics", "speed") else "", r.scratch, r.condition, r.overrides)
+    overrides = [(r.table if r.table in ("physics", "decide2", "speed") else "", r.scratch, r.condition,
+                  r.overrides)
                  for r in ROWS]
     assert len(overrides) == len(set(overrides))
     with pytest.raises(UserError, match="unknown table, condition or row"):
@@ -280,3 +284,38 @@ def test_a_failing_run_is_named_and_the_others_are_kept(tmp_path, monkeypatch, c
     saved = json.loads((out / "ablation.json").read_text())
     assert [r["row"] for r in saved["results"]] == ["night:blds:Model B (augment-only)"]
     assert [f["row"] for f in saved["failed"]] == ["night:main:base"]
+
+
+def test_decide2_rows_parse_and_are_scored_on_every_transfer_split(tmp_path, monkeypatch) -> None:
+    """The next experiment's table (issue 29) gets the physics table's transfer scoring: its rows
+    are handed every TRANSFER_CONDITIONS split and score_run is asked for the other two."""
+    from physdepth.config import Config, apply_overrides
+    decide2 = select("decide2")
+    for row in decide2:
+        apply_overrides(Config(), list(row.overrides))       # every row is a valid config
+    gated = [r for r in decide2 if "rca_gate=spearman" in " ".join(r.overrides)]
+    assert {r.condition for r in gated} == {"night", "fog"}
+    seen: dict[str, object] = {}
+    monkeypatch.setattr(ablate, "prepare_data", lambda out, cond, budget: tmp_path / cond)
+    monkeypatch.setattr(ablate, "run_row", lambda row, seed, root, run_dir, budget, threads:
+                        seen.setdefault(row.key, root) and {"row": row.key, "seed": seed,
+                                                            "test": {"abs_rel": 0.5}})
+    monkeypatch.setattr(ablate, "constant_reference", lambda root, budget: {"abs_rel": 1.0})
+    monkeypatch.setattr(ablate, "dcp_reference", lambda root, budget: {"abs_rel": 1.0})
+    rows = [gated[0], *select("night:main:base")]
+    run_ablation(tmp_path / "out", rows, Budget(), jobs=1)
+    assert seen[gated[0].key] == {c: tmp_path / c for c in ablate.TRANSFER_CONDITIONS}
+    assert seen["night:main:base"] == tmp_path / "night"
+    # run_row asks score_run for the transfer splits other than the row's own
+    monkeypatch.undo()
+    asked = {}
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    for name in ("config.yaml", "model.safetensors"):
+        (run_dir / name).write_text("")
+    monkeypatch.setattr(ablate, "score_run", lambda run_dir, root, budget, transfer:
+                        asked.update(root=root, transfer=transfer) or {"test": {"abs_rel": 0.5}})
+    roots = {c: tmp_path / c for c in ablate.TRANSFER_CONDITIONS}
+    ablate.run_row(gated[0], 0, roots, run_dir, Budget(), 1)
+    assert asked["root"] == roots[gated[0].condition]
+    assert set(asked["transfer"]) == set(ablate.TRANSFER_CONDITIONS) - {gated[0].condition}
