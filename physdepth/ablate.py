@@ -28,14 +28,16 @@ DETACHED = [*PHYSDEPTH, "loss.rca_detach_target=true"]
 ATTACHED = [*PHYSDEPTH, "loss.rca_detach_target=false"]
 # The default before issue 14: per-pixel μ and λ, f(R) from the wide head, d_ES detached.
 OLD_DEFAULT = [*DETACHED, "model.mu_mode=pixel", "model.lambda_mode=pixel", "model.fr_head=wide"]
-AUGMENT = ["data.augment_attenuation=true"]
+# Model B as the recorded runs of the tables below trained it (ground-truth depth, A = 0.1):
+# pinned, so that a seed or row not yet recorded trains what its recorded neighbours did.
+AUGMENT = ["data.augment_attenuation=true", "data.augment_depth=gt", "data.augment_airlight=dark"]
 # Splits every row of the physics table is scored on: a night-trained model scored in fog
 # measures transfer to air it was not trained in.
 TRANSFER_CONDITIONS = ("night", "fog", "night-fog")
 # Tables whose rows are scored on every TRANSFER_CONDITIONS split, not only their own.
 TRANSFER_TABLES = ("physics", "decide2")
 # Model B as fixed (issue 29): the network's own detached depth, the frame's own airlight.
-AUGMENT_FIXED = [*AUGMENT, "data.augment_depth=model", "data.augment_airlight=estimate"]
+AUGMENT_FIXED = ["data.augment_attenuation=true", "data.augment_depth=model", "data.augment_airlight=estimate"]
 # The next experiment (issue 29): does a gated attach let RCA help the depth where the plain
 # attach hurt it (night val 0.603 attached against 0.354 detached)? The ungated split attach is
 # its control: it differs from the gated row by the gate alone (rca_gate=none would also cut the
@@ -130,7 +132,7 @@ def _rows() -> list[Row]:
     # Day: only the two ends, so a regression of the physical parts in clear air would show.
     add("main", "base", BASE, "day")
     add("main", "+PPM+RCA (PhysDepth)", PHYSDEPTH, "day")
-    add("blds", "Model B (augment-only)", [*BASE, "data.augment_attenuation=true"])
+    add("blds", "Model B (augment-only)", [*BASE, *AUGMENT])
     add("plugin", "ResNet-18 host alone", ["model.host=resnet18", *BASE])
     add("plugin", "ResNet-18 + plug-in (fusion)", ["model.host=resnet18", "model.plugin_mode=fusion", *PHYSDEPTH])
     add("plugin", "ResNet-18 + plug-in (refine)", ["model.host=resnet18", "model.plugin_mode=refine", *PHYSDEPTH])

@@ -105,13 +105,14 @@ def verdict(deltas: list[float], against: str = "base") -> str:
 
 def format_physics_report(results: list[dict], splits: tuple[str, ...],
                           constants: dict[str, dict], dcp: dict[str, dict] | None = None,
-                          start: dict[str, dict] | None = None) -> str:
-    """Markdown tables of the physics rows, one per training condition; beside them the
-    references: a constant map, the dark-channel prior and (``start``) the pretrained start
-    before any self-supervised step, each as {split: metrics}."""
+                          start: dict[str, dict] | None = None, table: str = "physics") -> str:
+    """Markdown tables of the physics rows (or another transfer-scored ``table``, e.g. decide2),
+    one per training condition; beside them the references: a constant map, the dark-channel
+    prior and (``start``) the pretrained start before any self-supervised step, each as
+    {split: metrics}."""
     rows: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for r in results:
-        if r["table"] == "physics":
+        if r["table"] == table:
             rows[r["condition"]][r["label"]].append(r)
     lines = ["Values are the mean over seeds ± the half-width of the 95 % t-interval (sample std, "
              "ddof = 1); one value: one seed. Test abs_rel with median scaling, 48 test images a split. "
@@ -208,13 +209,13 @@ def _transfer_table(cond: str, by_label: dict[str, list[dict]], splits: tuple[st
 
 
 def plot_curves(results: list[dict], path: str | Path,
-                start_val: dict[str, float] | None = None) -> Path:
-    """Val abs_rel against step for every physics run (one panel per training condition);
+                start_val: dict[str, float] | None = None, table: str = "physics") -> Path:
+    """Val abs_rel against step for every run of ``table`` (one panel per training condition);
     ``start_val`` ({condition: val abs_rel}) draws the pretrained start at step 0."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    runs = [r for r in results if r["table"] == "physics" and r.get("curve")]
+    runs = [r for r in results if r["table"] == table and r.get("curve")]
     conds = sorted({r["condition"] for r in runs}) or ["night"]
     fig, axes = plt.subplots(1, len(conds), figsize=(6 * len(conds), 4), squeeze=False)
     # one colour a row across both panels, so a row is found by its colour in either

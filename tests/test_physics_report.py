@@ -107,3 +107,13 @@ def test_pooled_verdict_rounds_the_unrounded_mean() -> None:
     assert "not distinguishable from base: -0.071 ± 0.104" in text              # night alone
     line = next(l for l in text.splitlines() if "pooled over night, fog" in l)
     assert "(6 pairs; not a planned test): better than base: -0.072 ± 0.060" in line
+
+
+def test_the_report_reads_another_transfer_table_when_named() -> None:
+    results = [_run("base", 0, "night", 0.5), {**_run("base", 0, "night", 0.3), "table": "decide2"},
+               {**_run("gated", 0, "night", 0.25), "table": "decide2"}]
+    physics = format_physics_report(results, ("night",), {"night": {"abs_rel": 0.68}})
+    decide2 = format_physics_report(results, ("night",), {"night": {"abs_rel": 0.68}}, table="decide2")
+    assert "| gated |" not in physics and "| gated |" in decide2
+    base_rows = lambda text: [ln for ln in text.splitlines() if ln.startswith("| base |")]  # noqa: E731
+    assert "0.300" in base_rows(decide2)[0] and "0.300" not in base_rows(physics)[0]

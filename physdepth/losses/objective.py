@@ -174,7 +174,9 @@ def compute_losses(batch: dict, output: Any, axisangle: torch.Tensor | None,
     Returns:
         {"loss": scalar tensor with grad, "terms": {name: detached scalar}} with the unweighted
         terms that were computed, plus diagnostics (``automask_fraction``: share of pixels
-        masked as static; ``warp_valid_fraction``; ``rca_valid_fraction``).
+        masked as static; ``warp_valid_fraction``; ``rca_valid_fraction``; with a split
+        attach (``cfg.rca_gate``), ``rca_depth``, ``rca_gate`` (mean over images) and
+        ``rca_spearman``: :func:`rca_term`).
     """
     image = batch["image"]
     sources = batch.get("sources")
