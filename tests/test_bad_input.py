@@ -598,13 +598,16 @@ def test_model_b_fills_holes_at_the_study_cap_not_the_network_range(tmp_path, mo
     from physdepth.train import PhysDepthModule
 
     root = make_robotcar(tmp_path / "rc")
+    # data.augment_depth=gt: the setting that reads the ground truth, and so meets its holes
     cfg = apply_overrides(Config(), [f"data.spec=robotcar:{root}", "data.augment_attenuation=true",
-                                     "data.height=64", "data.width=128", "model.max_depth=80"])
+                                     "data.augment_depth=gt", "data.height=64", "data.width=128",
+                                     "model.max_depth=80"])
     module = PhysDepthModule(cfg.to_dict())
     seen: list[float] = []
     real = study.attenuate
     monkeypatch.setattr(study, "attenuate",
-                        lambda img, d, b, max_depth: seen.append(max_depth) or real(img, d, b, max_depth=max_depth))
+                        lambda img, d, b, max_depth, **kw: seen.append(max_depth)
+                        or real(img, d, b, max_depth=max_depth, **kw))
     depth = torch.full((2, 1, 64, 128), 5.0)
     depth[:, :, :8] = 0.0                                   # a band of holes (sky)
     batch = {"image": torch.rand(2, 3, 64, 128), "depth": depth, "has_depth": torch.tensor([True, True])}

@@ -156,6 +156,8 @@ def test_training_batches_kitti_ground_truth_of_mixed_sizes(tmp_path, monkeypatc
     assert main(["train", "--data", f"kitti:{root}", "--max-steps", "1", "--height", "32", "--width", "64",
                  "--batch-size", str(len(data)), "--out", str(tmp_path / "run"), "--no-eval",
                  "--no-progress", "--threads", "1", "data.num_workers=0", "data.augment_attenuation=true",
-                 "train.checkpoint_every=1000", "data.val_samples=1"]) == 0
+                 # gt: the setting whose attenuation reads the ground truth (the default, the
+                 # network's own depth, reads none)
+                 "data.augment_depth=gt", "train.checkpoint_every=1000", "data.val_samples=1"]) == 0
     assert len(seen) == 1 and isinstance(seen[0], list) and len(seen[0]) == len(data)
     assert {tuple(d.shape) for d in seen[0]} == {tuple(data[i]["depth"].shape) for i in range(len(data))}
