@@ -39,7 +39,8 @@ from physdepth.data.transforms import hflip_batch
 from physdepth.data.readers.triplets import collate_samples
 from physdepth.losses.objective import compute_losses, loss_config_at
 from physdepth.losses.photometric import ssim
-from physdepth.physics.attenuation import G_DEFAULT, rca_depth
+from physdepth.physics.attenuation import G_DEFAULT, attenuate, rca_depth
+from physdepth.physics.dark_channel import scene_airlight
 from physdepth.models.encoders import HierarchicalEncoder, ViTEncoder
 from physdepth.models.physdepth import PhysDepth, model_config
 from physdepth.models.ppm import F_EPS, _softplus_inverse, _WideHead
@@ -941,13 +942,11 @@ def test_augment_depth_model_thickens_the_air_with_the_networks_own_depth(batch)
 
 
 def attenuate_like_study(img, depth, beta, airlight=(0.1, 0.1, 0.1)):
-    from physdepth.study import attenuate
     return attenuate(img, depth, beta, airlight=airlight, max_depth=80.0)
 
 
 @covers("data.augment_airlight")
 def test_augment_airlight_estimate_uses_the_frames_own_airlight(batch):
-    from physdepth.physics import scene_airlight
     hazy = lit("data.augment_attenuation=true", "data.augment_max_beta=1000")
     dark = lit("data.augment_attenuation=true", "data.augment_max_beta=1000", "data.augment_airlight=dark")
     # air thick enough to hide the scene: the network sees the airlight (night frame here: 0.1
