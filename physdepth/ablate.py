@@ -29,6 +29,10 @@ ATTACHED = [*PHYSDEPTH, "loss.rca_detach_target=false"]
 # The default before issue 14: per-pixel μ and λ, f(R) from the wide head, d_ES detached.
 OLD_DEFAULT = [*DETACHED, "model.mu_mode=pixel", "model.lambda_mode=pixel", "model.fr_head=wide"]
 AUGMENT = ["data.augment_attenuation=true"]
+# The recipes the `recipe` table compares (all with the same EMA, saved and tested).
+RECIPE_EMA = ["train.ema_decay=0.995", "train.select=ema"]
+RECIPES = {"constant": ["train.schedule=constant", *RECIPE_EMA],
+           "cosine": ["train.schedule=cosine", "train.warmup_steps=50", "train.lr_final_ratio=0.1", *RECIPE_EMA]}
 # Splits every row of the physics table is scored on: a night-trained model scored in fog
 # measures transfer to air it was not trained in.
 TRANSFER_CONDITIONS = ("night", "fog", "night-fog")
@@ -131,6 +135,13 @@ def _rows() -> list[Row]:
     add("mu_lambda", "mu & lambda per-pixel", [*PHYSDEPTH, "model.mu_mode=pixel", "model.lambda_mode=pixel"])
     for g in (1.0, 2.0):
         add("g", f"g={g}", [*PHYSDEPTH, f"loss.g={g}"])
+    # The training recipe: constant LR against cosine with warm-up, every run with an EMA of
+    # the weights (what it saves and is tested with); val logs the trained weights beside the
+    # EMA's, so last, best and EMA selection are all read from one run's curve.
+    for cond in ("night", "fog"):
+        for schedule, ov in RECIPES.items():
+            add("recipe", f"base {schedule}", [*BASE, *ov], cond)
+            add("recipe", f"PhysDepth {schedule}", [*DETACHED, *ov], cond)
     for name, model in SPEED_CANDIDATES.items():
         add("speed", name, [*PHYSDEPTH, *(f"model.{k}={v}" for k, v in model.items())])
     return r
@@ -315,6 +326,8 @@ def learning_curve(run_dir: Path) -> list[dict]:
             for line in csv.DictReader(f):
                 if line.get("val/abs_rel"):
                     point = {"step": int(line["step"]), "val_abs_rel": float(line["val/abs_rel"])}
+                    if line.get("val/abs_rel_raw"):   # with an EMA: the trained weights' own score
+                        point["val_abs_rel_raw"] = float(line["val/abs_rel_raw"])
                     if line.get("val/d_r_abs_rel"):
                         point["val_d_r_abs_rel"] = float(line["val/d_r_abs_rel"])
                     points[point["step"]] = point
@@ -457,6 +470,7 @@ TABLE_TITLES = {
     "g": "g values; reference: g = 1.3938 = PhysDepth",
     "blds": "Cov of Model A / B / C (tab:blds_ablation): A = base, C = PhysDepth (main table)",
     "plugin": "Plug-in on a Monodepth2-style ResNet-18 host (tab:plug-in)",
+    "recipe": "Training recipe: constant LR vs cosine with warm-up, both with an EMA of the weights",
     "speed": "Lean candidates (issue 16), PhysDepth from scratch; latency: bench/bench_candidates.py",
 }
 

@@ -77,7 +77,7 @@ def ablated(tmp_path_factory):
 def test_every_paper_table_has_rows_and_rows_differ() -> None:
     tables = {r.table for r in ROWS}
     assert tables == {"physics", "main", "channel", "base_channel", "attenuation", "fr", "mu_lambda",
-                      "g", "blds", "plugin", "speed"}
+                      "g", "blds", "plugin", "speed", "recipe"}
     mu_lambda = {r.label: r.overrides for r in ROWS if r.table == "mu_lambda"}
     assert any("model.mu_mode=fixed" in o and not any("lambda_mode" in x for x in o) for o in mu_lambda.values())
     assert any("model.lambda_mode=pixel" in o and not any("mu_mode" in x for x in o) for o in mu_lambda.values())
@@ -91,7 +91,7 @@ def test_every_paper_table_has_rows_and_rows_differ() -> None:
     assert [r.key for r in select(",".join(keys[:3]))] == keys[:3]
     # No two rows of one experiment train the same thing (the physics and speed tables repeat
     # some of the paper tables' settings at their own budget, the physics one from another start).
-    overrides = [(r.table if r.table in ("physics", "speed") else "", r.scratch, r.condition, r.overrides)
+    overrides = [(r.table if r.table in ("physics", "speed", "recipe") else "", r.scratch, r.condition, r.overrides)
                  for r in ROWS]
     assert len(overrides) == len(set(overrides))
     with pytest.raises(UserError, match="unknown table, condition or row"):
@@ -204,11 +204,13 @@ def test_learning_curve_joins_the_parts_of_a_resumed_run(tmp_path) -> None:
     logs = tmp_path / "logs"
     logs.mkdir()
     (logs / "metrics.part1.csv").write_text("step,val/abs_rel,val/d_r_abs_rel\n249,0.5,0.7\n499,0.45,0.69\n")
-    (logs / "metrics.csv").write_text("step,train/loss,val/abs_rel\n499,0.1,\n499,,0.44\n749,,0.4\n")
+    (logs / "metrics.csv").write_text("step,train/loss,val/abs_rel,val/abs_rel_raw\n499,0.1,,\n499,,0.44,\n"
+                                      "749,,0.4,0.43\n")
     curve = learning_curve(tmp_path)
     assert [p["step"] for p in curve] == [249, 499, 749]
     assert curve[1] == {"step": 499, "val_abs_rel": 0.44}           # the later log wins
     assert curve[0]["val_d_r_abs_rel"] == 0.7
+    assert curve[2] == {"step": 749, "val_abs_rel": 0.4, "val_abs_rel_raw": 0.43}  # EMA runs: both
 
 
 def test_paired_deltas_match_rows_by_seed() -> None:
