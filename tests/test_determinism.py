@@ -1,16 +1,16 @@
 """A training run is a pure function of its seed at a fixed thread count, survives kill -9, and
 metrics.json says what it was determined by.
 
-All runs are `python -m physdepth train` processes on one thread, as a user runs them (a run's
-numbers must not depend on what earlier tests left in this process), sharing one reference:
+The runs compared to the bit are `python -m physdepth train` processes on one thread, as a user
+runs them (a run's numbers must not depend on what earlier tests left in this process):
 - clean: seed 3, uninterrupted, with the test evaluation that writes metrics.json;
 - killed: the same seed, but loading data in a DataLoader worker and validating after every
   step, SIGKILLed once a checkpoint at step >= 4 exists, then --resume'd to the end: it must
   reach the same step and, to the bit, the same weights and losses (data order is a pure
   function of (seed, step); the optimizer and RNG state come from the checkpoint; neither the
   worker nor a validation pass draws from the training's random streams);
-- another seed: the weights must change.
-Four processes in two rounds of two: (killed, clean), then (resume, other seed).
+- another seed: the weights must change (trained in this process: it only has to differ).
+Three processes: (killed, clean), then the resume, beside the other seed trained in this process.
 """
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file
 
 from physdepth.cli import main
+from global_state import restored_global_state
 
 MAX_STEPS = 8
 ARGS = ["--max-steps", str(MAX_STEPS), "--height", "32", "--width", "64", "--batch-size", "2",
@@ -74,7 +75,8 @@ def _wait_for_checkpoint(proc: subprocess.Popen, ckpts: Path, min_step: int, tim
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict:
-    """Every run of the module, two processes at a time: (killed, clean), then (resume, other)."""
+    """Every run of the module: (killed, clean) as two processes, then the resumed process
+    beside the other seed, trained here."""
     tmp = tmp_path_factory.mktemp("determinism")
     clean, killed, other = (tmp / n for n in ("clean", "killed", "other"))
     killed_flags = ("--no-eval", "data.num_workers=1", "train.val_every=1")
@@ -92,10 +94,11 @@ def runs(tmp_path_factory) -> dict:
         resumed = _start(killed, *killed_flags, "--resume")
         procs.append(resumed)
         _finish(b)
-        d = _start(other, "--no-eval", "train.seed=4")
-        procs.append(d)
+        # Another seed only has to differ, not match anything to the bit: in this process,
+        # while the resumed run trains (a fresh process costs ~14 s of imports).
+        with restored_global_state():
+            assert main(["train", "--out", str(other), "--no-eval", *ARGS, "train.seed=4"]) == 0
         _finish(resumed)
-        _finish(d)
     finally:
         for p in procs:
             if p.poll() is None:

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from physdepth.config import ModelConfig
-from physdepth.constants import MAX_DEPTH
+from physdepth.constants import FUSED_ADAM_DEVICES, MAX_DEPTH
 from physdepth.data.synth.dataset import SyntheticDataset
 from physdepth.errors import UserError
 from physdepth.evaluation.metrics import depth_metrics
@@ -134,7 +134,7 @@ def pretrain(out: str | Path, model_cfg=None, budget: PretrainBudget | None = No
     red_head = RedDepthHead(ppm.feature_channels, max_depth=cfg.max_depth)
     params = [*base.encoder.parameters(), *base.neck.parameters(), *base.attention.parameters(),
               *base.decoder.parameters(), *ppm.parameters(), *red_head.parameters()]
-    opt = torch.optim.Adam(params, lr=budget.lr)
+    opt = torch.optim.Adam(params, lr=budget.lr, fused=params[0].device.type in FUSED_ADAM_DEVICES)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=budget.lr, total_steps=budget.steps,
                                                 pct_start=0.1)
     train_ds, val_ds = _datasets(budget)
