@@ -10,7 +10,7 @@ Every candidate is the predictor a user gets (`physdepth.load` of a checkpoint w
 fp32 / bf16, of the exported fp32 .onnx and of its `--quantize int8` file with runtime
 onnxruntime / openvino), all at one intra-op thread by default (torch, ONNX Runtime and
 OpenVINO alike), timed in interleaved rounds (bench/common.py). Weights: the committed
-day-pretrained start (bench/results/pretrain) when it fits the preset, else random; parity on
+day-pretrained start (runs/pretrain-start, from scripts/restore_pretrained_start.py) when it fits the preset, else random; parity on
 random weights says little (their depth is nearly constant: see `reference_spread`).
 Writes bench/results/runtime.json (another --preset P: runtime_P.json; --quick:
 runtime_quick.json) and prints a markdown table.
@@ -30,7 +30,7 @@ from common import RESULTS, interleaved, machine, set_threads, table, write_resu
 from physdepth.config import Config, apply_overrides, apply_preset
 from physdepth.errors import UserError
 
-PRETRAIN = RESULTS / "pretrain"
+PRETRAIN = RESULTS.parents[1] / "runs" / "pretrain-start"   # scripts/restore_pretrained_start.py
 CPU_FLAGS = ("avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8")
 
 
@@ -57,7 +57,7 @@ def build_config(preset: str, overrides: list[str], height: int, width: int,
     record = folder / "pretrain.json"
     if not record.is_file():
         if weights == "auto":
-            return cfg, "random (no bench/results/pretrain)"
+            return cfg, f"random (no {PRETRAIN}: scripts/restore_pretrained_start.py)"
         raise UserError(f"--weights {folder}: no pretrain.json (a `physdepth pretrain` folder)")
     info = json.loads(record.read_text())
     fits = all(info.get(k) == getattr(cfg.model, k) for k in ("encoder", "ppm_encoder", "neck_dim")) \

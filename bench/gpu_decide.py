@@ -5,7 +5,7 @@
     [--steps 5000] [--jobs 4] [--rows night:physics:base,...] [--pretrained DIR]
 
 Rows (default): base and PhysDepth (detached) on night and on fog, seed 0, from the day-pretrained
-start (bench/results/pretrain, the CPU rows' start), run `--jobs` at a time on the one card, each
+start (runs/pretrain-start from scripts/restore_pretrained_start.py, the CPU rows' start; carry it to the device), run `--jobs` at a time on the one card, each
 with 16 / jobs CPU threads and 3 loader workers, in --out (runs/gpu_decide). Every finished run's
 result is written to --results the moment it ends, so a call cut short by its time limit returns
 the rows it finished, and the same command resumes. The data are rendered on the machine in parallel (60 x 12 frames a condition at
@@ -13,8 +13,9 @@ the rows it finished, and the same command resumes. The data are rendered on the
 (card, per-row test metrics and transfer, wall times) goes to RESULTS/gpu_decide.json and the
 markdown tables to RESULTS/report.md (with --smoke: bench/results/gpu_decide_smoke.json).
 
-The tracked tree (66.4 MB, 63 MB of it the pretrained start) must stay under the 64 MiB that
-travels to a device; see BENCHMARKS.md, "GPU".
+The pretrained start is not in the tracked tree (it lives in the git history): restore it with
+scripts/restore_pretrained_start.py and carry runs/pretrain-start to the device (the tree and
+the carried paths must stay under the 64 MiB that travels); see BENCHMARKS.md, "GPU".
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ def main() -> None:
     parser.add_argument("--rows", default=DEFAULT_ROWS, help="row keys, as `physdepth ablate --rows`")
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--jobs", type=int, default=4, help="trainings sharing the card at once")
-    parser.add_argument("--pretrained", default=str(RESULTS / "pretrain"), help="a `physdepth pretrain` folder")
+    parser.add_argument("--pretrained", default=str(RESULTS.parent.parent / "runs" / "pretrain-start"), help="a `physdepth pretrain` folder")
     args = parser.parse_args()
     cores = os.cpu_count() or 1
     if args.smoke:

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default="runs/decide")
-    ap.add_argument("--pretrained", default=str(ROOT / "results" / "pretrain"))
+    ap.add_argument("--pretrained", default=str(ROOT.parent / "runs" / "pretrain-start"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     budget = Budget()
