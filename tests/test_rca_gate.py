@@ -11,7 +11,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from scipy.stats import spearmanr
 
 from physdepth.models.build import build_model
 from physdepth.config import Config, ConfigError, LossConfig, apply_overrides
@@ -97,7 +96,24 @@ def test_gate_ramps_linearly_from_gate_min_to_one() -> None:
     assert (rca_gate(a, b, None, "open", 0.2)[0] == 1).all()
 
 
-def test_spearman_matches_scipy_on_random_data_with_a_mask_and_ties() -> None:
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 0..n-1 with tied values sharing the mean of their ranks (NumPy, independent of the
+    torch implementation under test)."""
+    ranks = np.empty(len(x))
+    ranks[np.argsort(x, kind="stable")] = np.arange(len(x))
+    for value in np.unique(x):
+        ranks[x == value] = ranks[x == value].mean()
+    return ranks
+
+
+def _spearman_reference(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.corrcoef(_average_ranks(a), _average_ranks(b))[0, 1])
+
+
+def test_spearman_matches_a_rank_reference_on_random_data_with_a_mask_and_ties() -> None:
+    # scipy.stats.spearmanr gives 0.8696565534786727 for this pair (one tie in the second)
+    assert _spearman_reference(np.array([1, 2, 3, 4, 5, 6.0]), np.array([2, 1, 4, 3, 6, 6.0])) == \
+        pytest.approx(0.8696565534786727, abs=1e-12)
     rng = np.random.default_rng(0)
     a = rng.random((3, 1, 12, 20))
     b = a ** 2 + 0.3 * rng.random((3, 1, 12, 20))
@@ -106,7 +122,7 @@ def test_spearman_matches_scipy_on_random_data_with_a_mask_and_ties() -> None:
     got = spearman_per_image(torch.from_numpy(a), torch.from_numpy(b), torch.from_numpy(valid))
     for i in range(3):
         m = valid[i].ravel()
-        want = spearmanr(a[i].ravel()[m], b[i].ravel()[m]).statistic
+        want = _spearman_reference(a[i].ravel()[m], b[i].ravel()[m])
         assert got[i].item() == pytest.approx(want, abs=1e-12)
 
 
