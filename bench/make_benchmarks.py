@@ -7,15 +7,14 @@ bench/benchmarks_template.md.
 
 The template is markdown; a line that is exactly ``{{name}}`` is replaced by the table ``name``
 (one function below each), built from the records only. Every table names its record file.
-Standard library only: nothing here imports physdepth, so moving the package's modules cannot
-break it. The experiment's tables reproduce bench/decide_report.py's (read from
-bench/results/decide_summary.json, which holds the run records and references it used).
+Besides the standard library it uses only physdepth.experiments.seeds (the seed statistics the
+reports use, itself standard library). The experiment's tables reproduce bench/decide_report.py's
+(read from bench/results/decide_summary.json, which holds the run records and references it used).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import re
 import statistics
 import sys
@@ -27,14 +26,13 @@ ROOT = BENCH.parent
 RESULTS = BENCH / "results"
 TEMPLATE = BENCH / "benchmarks_template.md"
 OUTPUT = ROOT / "BENCHMARKS.md"
+sys.path.insert(0, str(ROOT))                  # run from a checkout without an install
+
+from physdepth.experiments.seeds import mean_ci  # noqa: E402
 
 HOST = "ResNet-18 (Monodepth2)"                       # the latency reference of candidates.json
 LITE = "mobilenetv4_conv_small + dw + PPM half"       # the `lite` preset as a candidate
 SPLITS = ("night", "fog", "night-fog")                # the experiment's test splits
-
-# Two-sided 95 % Student-t quantiles by degrees of freedom (the same table the report uses).
-_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
-
 
 def load(name: str) -> dict:
     return json.loads((RESULTS / name).read_text(encoding="utf-8"))
@@ -47,16 +45,6 @@ def record(*names: str) -> str:
 def table(header: list[str], rows: list[list[str]]) -> list[str]:
     return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
             + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
-
-
-def mean_ci(values: list[float]) -> tuple[float, float | None]:
-    """Mean and the half-width of its 95 % t-interval (sample std, ddof = 1); None for n < 2."""
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return mean, None
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    return mean, _T95.get(n - 1, 1.96) * sd / math.sqrt(n)
 
 
 def mean_sd(values: list[float], digits: int = 3) -> str:

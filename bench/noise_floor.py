@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 from pathlib import Path
@@ -36,50 +35,11 @@ sys.path.insert(0, str(ROOT))
 
 from common import write_results  # noqa: E402
 
-Z975, Z80 = statistics.NormalDist().inv_cdf(0.975), statistics.NormalDist().inv_cdf(0.80)
+from physdepth.experiments.seeds import pairs_for_interval, pairs_for_power  # noqa: E402
+
 EFFECTS = (0.03, 0.05)
 HALF_WIDTH = 0.03
 GOAL_SD = 0.02
-
-
-def t_two_sided_coverage(t: float, df: int) -> float:
-    """P(|T| ≤ t) for Student's t with integer ``df`` ≥ 1 (the closed forms of Abramowitz &
-    Stegun 26.7.3–4 in θ = atan(t/√df))."""
-    theta = math.atan(t / math.sqrt(df))
-    c2, s = math.cos(theta) ** 2, math.sin(theta)
-    if df % 2:           # odd: (2/π)(θ + sinθ·cosθ·(1 + 2/3 cos² + 2·4/(3·5) cos⁴ + …))
-        total, term = 0.0, math.cos(theta)
-        for k in range(1, df - 1, 2):
-            total += term
-            term *= c2 * (k + 1) / (k + 2)
-        return 2 / math.pi * (theta + s * total) if df > 1 else 2 * theta / math.pi
-    total, term = 0.0, 1.0   # even: sinθ·(1 + 1/2 cos² + 1·3/(2·4) cos⁴ + …)
-    for k in range(1, df, 2):
-        total += term
-        term *= c2 * k / (k + 1)
-    return s * total
-
-
-def t_quantile_975(df: int) -> float:
-    """t₀.₉₇₅ with ``df`` degrees of freedom (the 95 % two-sided quantile), by bisection."""
-    lo, hi = 0.0, 1000.0
-    for _ in range(200):
-        mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if t_two_sided_coverage(mid, df) < 0.95 else (lo, mid)
-    return (lo + hi) / 2
-
-
-def pairs_for_power(sd: float, effect: float) -> int:
-    """Pairs a paired t-test needs to detect ``effect`` (two-sided α = 0.05, power 0.8)."""
-    return max(2, math.ceil(((Z975 + Z80) * sd / effect) ** 2 + Z975 ** 2 / 2))
-
-
-def pairs_for_interval(sd: float, half_width: float = HALF_WIDTH) -> int:
-    """The smallest n ≥ 2 whose 95 % t-interval of a paired mean is at most ±``half_width``."""
-    n = 2
-    while t_quantile_975(n - 1) * sd / math.sqrt(n) > half_width and n < 10_000:
-        n += 1
-    return n
 
 
 def _records(folder: Path) -> list[dict]:
@@ -105,7 +65,7 @@ def summarise(name: str, pairs: list[dict]) -> dict:
            "records_without_code": sum(not all(p["code"]) for p in pairs)}
     if sd is not None:
         out["pairs_for_power"] = {str(e): pairs_for_power(sd, e) for e in EFFECTS}
-        out["pairs_for_interval"] = pairs_for_interval(sd)
+        out["pairs_for_interval"] = pairs_for_interval(sd, HALF_WIDTH)
     return out
 
 

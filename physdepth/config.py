@@ -14,10 +14,13 @@ from typing import Any, get_type_hints
 import yaml
 
 from physdepth.constants import MAX_DEPTH, RCA_G
+from physdepth.errors import UserError
 
 
-class ConfigError(ValueError):
-    """A configuration value or file is wrong (the message names it)."""
+class ConfigError(UserError, ValueError):
+    """A configuration value or file is wrong (the message names it). A UserError, so every
+    command reports it on one line with exit code 2, wherever the config came from (a file,
+    an override, a checkpoint)."""
 
 
 # Sizes a config may ask for. A config also arrives inside weight files (hostile ones too), and
@@ -336,6 +339,8 @@ _RANGES: dict[tuple[str, str], tuple[Any, str]] = {
     # 1 would freeze the average at the initial weights
     ("TrainConfig", "ema_decay"): (lambda v: 0 <= v < 1, "in [0, 1) (0: no EMA)"),
     # 1 would leave the gate shut at every rho (the ramp divides by 1 - rca_gate_min)
+    ("LossConfig", "rca_attach_weight"): (lambda v: v is None or 0 <= v < float("inf"),
+                                          "a number >= 0, or null (then loss.rca)"),
     ("LossConfig", "rca_gate_min"): (lambda v: -1 <= v < 1, "a rank correlation in [-1, 1)"),
 }
 

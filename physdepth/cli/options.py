@@ -11,7 +11,7 @@ from typing import Any
 
 from physdepth.data import registry
 from physdepth.errors import UserError
-from physdepth.evaluation.evaluate import Protocol
+from physdepth.evaluation.evaluate import Protocol, dataset_protocol
 
 DEFAULT_SIZE = (192, 640)  # only when neither the model nor the options give an input size
 
@@ -34,27 +34,12 @@ def add_protocol_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def dataset_defaults(spec: str) -> dict[str, Any]:
-    """The field's protocol for this dataset (caps, crop) from the data registry, if it has one."""
-    fn = getattr(registry, "default_protocol", None)
-    return dict(fn(spec)) if fn is not None else {"dataset": spec}
-
-
-def build_protocol(args: argparse.Namespace, dataset: Any = None):
-    """Protocol = dataset defaults (registry), overridden by the command-line options."""
-    defaults = dataset_defaults(args.data)
-    fields = {k: defaults[k] for k in ("min_depth", "max_depth", "median_scaling", "crop")
-              if k in defaults}
-    if args.min_depth is not None:
-        fields["min_depth"] = args.min_depth
-    if args.max_depth is not None:
-        fields["max_depth"] = args.max_depth
-    if args.crop is not None:
-        fields["crop"] = None if args.crop == "none" else args.crop
-    if args.no_median_scaling:
-        fields["median_scaling"] = False
-    gt_source = getattr(dataset, "gt_source", None) or Protocol.gt_source
-    return Protocol(**fields, split=args.split, gt_source=str(gt_source), dataset=args.data)
+def build_protocol(args: argparse.Namespace, dataset: Any = None) -> Protocol:
+    """Protocol = the dataset's (evaluation.dataset_protocol), overridden by the command line."""
+    gt_source = getattr(dataset, "gt_source", None)
+    return dataset_protocol(args.data, args.split, gt_source=str(gt_source) if gt_source else None,
+                            min_depth=args.min_depth, max_depth=args.max_depth, crop=args.crop,
+                            median_scaling=False if args.no_median_scaling else None)
 
 
 def input_size(args: argparse.Namespace, predictors: list[Any]) -> tuple[int, int]:

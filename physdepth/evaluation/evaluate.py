@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from physdepth.constants import MAX_DEPTH
+from physdepth.data import registry
 from physdepth.data.readers.triplets import collate_samples
 from physdepth.errors import UserError
 from physdepth.evaluation.metrics import CROPS, METRIC_NAMES, depth_metrics_many
@@ -62,6 +63,27 @@ class Protocol:
         preds = resize_to(preds, gt.shape[-2:])
         return depth_metrics_many(preds, gt, self.min_depth, self.max_depth,
                                   self.median_scaling, self.crop)
+
+
+PROTOCOL_FIELDS = ("min_depth", "max_depth", "median_scaling", "crop")
+
+
+def dataset_protocol(spec: str, split: str = "test", gt_source: str | None = None,
+                     default_max_depth: float | None = None, **overrides: Any) -> Protocol:
+    """The protocol dataset ``spec`` is scored under: the field's caps and crop for it
+    (data.registry.default_protocol), ``default_max_depth`` where the dataset names no cap, then
+    the ``overrides`` that are not None (min_depth, max_depth, median_scaling, crop; crop "none"
+    turns the dataset's crop off). Every command that scores depth builds its protocol here."""
+    unknown = sorted(set(overrides) - set(PROTOCOL_FIELDS))
+    if unknown:
+        raise TypeError(f"dataset_protocol: unknown field(s) {', '.join(unknown)}")
+    defaults = registry.default_protocol(spec)
+    fields = {k: v for k, v in defaults.items() if k in PROTOCOL_FIELDS}
+    if default_max_depth is not None:
+        fields.setdefault("max_depth", default_max_depth)
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    gt_source = gt_source or defaults.get("gt_source") or Protocol.gt_source
+    return Protocol(**fields, split=split, gt_source=str(gt_source), dataset=spec)
 
 
 @dataclass

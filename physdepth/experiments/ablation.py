@@ -23,7 +23,7 @@ from typing import Any
 from physdepth.data.readers.folder import FolderDataset
 from physdepth.data.synth.dataset import write_synthetic
 from physdepth.errors import UserError
-from physdepth.evaluation.evaluate import Protocol, evaluate
+from physdepth.evaluation.evaluate import dataset_protocol, evaluate
 from physdepth.evaluation.study import DEFAULT_BETAS, attenuation_study
 from physdepth.experiments.seeds import mean_std
 from physdepth.files.atomic import write_json_atomic
@@ -386,7 +386,7 @@ def _score(predict_fn: Any, data_root: Path, split: str, budget: Budget, name: s
 
     ds = FolderDataset(data_root, split, budget.height, budget.width, with_sources=False)
     subset = torch.utils.data.Subset(ds, range(min(len(ds), budget.eval_images)))
-    proto = Protocol(split=split, dataset=f"folder:{data_root.name}", gt_source="synthetic z-depth")
+    proto = dataset_protocol(f"folder:{data_root}", split, gt_source="synthetic z-depth")
     return evaluate(predict_fn, subset, proto, batch_size=8, progress=False, name=name).mean
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +25,7 @@ from physdepth.config import Config
 from physdepth.constants import STRIDE
 from physdepth.errors import UserError
 from physdepth.export.quantize import QUANT_MODES, QuantizeReport, quantize_onnx
+from physdepth.files.atomic import move_into_place, temp_beside
 from physdepth.models.checkpoint import load_model
 from physdepth.models.reparam import fold_reparameterizable, has_reparameterizable
 from physdepth.runtime.onnxruntime import (INPUT_NAME, META_CONFIG, META_DYNAMIC, META_METRIC, META_NAME,
@@ -231,7 +231,7 @@ def export_onnx(checkpoint_or_model, out_path: str | Path, height: int | None = 
         raise UserError(f"quantize {quantize!r}: expected one of {', '.join(QUANT_MODES)}")
     out_path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = DepthOnly(model.cpu().float().eval()).eval()
-    tmp = out_path.with_name(f".{out_path.stem}.tmp{os.getpid()}.onnx")
+    tmp = temp_beside(out_path)
     note = ""
     try:
         try:
@@ -255,7 +255,7 @@ def export_onnx(checkpoint_or_model, out_path: str | Path, height: int | None = 
             quantized = quantize_onnx(tmp, out_path, wrapper, "the fp32 PyTorch model", quantize,
                                       calibration_frames)
         else:
-            os.replace(tmp, out_path)
+            move_into_place(tmp, out_path)
     finally:
         tmp.unlink(missing_ok=True)
     return ExportReport(out_path, height, width, dynamic, opset, max_abs, max_rel, checks,

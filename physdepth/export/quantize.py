@@ -28,7 +28,6 @@ import ast
 import contextlib
 import json
 import logging
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -39,6 +38,7 @@ import torch
 
 from physdepth.data.synth.dataset import render_sequence
 from physdepth.errors import UserError
+from physdepth.files.atomic import move_into_place, temp_beside
 from physdepth.runtime.onnxruntime import INPUT_NAME, META_QUANT, META_SIZE, SessionRunner
 
 INT8_MAX_MEDIAN_REL = 0.02      # the bound: median |int8 - fp32| / fp32 depth on held-out frames
@@ -252,7 +252,7 @@ def quantize_onnx(fp32_path: str | Path, out_path: str | Path,
     keep = fp32_nodes(model)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     # Not the name export_onnx gives its fp32 temp file, which may be this function's input.
-    tmp = out_path.with_name(f".{out_path.stem}.int8tmp{os.getpid()}.onnx")
+    tmp = temp_beside(out_path, "int8tmp")
     try:
         with _quiet_root_logger():
             quantize_static(model, str(tmp), _Calibration(calib, INPUT_NAME),
@@ -274,7 +274,7 @@ def quantize_onnx(fp32_path: str | Path, out_path: str | Path,
         for key, value in {**meta, META_QUANT: json.dumps(info)}.items():
             quantized.metadata_props.add(key=key, value=value)
         onnx.save(quantized, str(tmp))
-        os.replace(tmp, out_path)
+        move_into_place(tmp, out_path)
     finally:
         tmp.unlink(missing_ok=True)
     return QuantizeReport(out_path, mode, reference_name, error, calibration_frames, parity_frames,

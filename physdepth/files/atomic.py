@@ -149,10 +149,27 @@ def atomic_path(path: str | os.PathLike, root: str | os.PathLike | None = None) 
     os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
     try:
         yield tmp
-        os.replace(tmp, path)
+        move_into_place(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def temp_beside(path: str | os.PathLike, tag: str = "tmp") -> Path:
+    """A hidden per-process temporary name beside ``path`` with its suffix, for writers that fill
+    a file across several calls or hand it to another step first (the ONNX export, its int8
+    pass, the MP4 writer); :func:`move_into_place` finishes it."""
+    path = Path(path)
+    return path.with_name(f".{path.stem}.{tag}{os.getpid()}{path.suffix}")
+
+
+def move_into_place(tmp: str | os.PathLike, path: str | os.PathLike) -> Path:
+    """The last step of every atomic write here: ``tmp`` replaces ``path`` in one rename, so a
+    reader sees the old file or the new one, never a part; a device or FIFO at ``path`` is
+    refused (UserError) instead of being swapped for a file."""
+    check_regular_target(path)
+    os.replace(tmp, path)
+    return Path(path)
 
 
 def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any],

@@ -3,7 +3,6 @@ depth frame coloured with the first frame's range (files.depthmaps) so that the 
 flicker."""
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +11,7 @@ import numpy as np
 
 from physdepth.errors import UserError
 from physdepth.files import images
-from physdepth.files.atomic import check_regular_target
+from physdepth.files.atomic import move_into_place, temp_beside
 from physdepth.files.depthmaps import colorize_fixed, inverse_depth_range
 
 VIDEO_MODES = ("side-by-side", "depth", "none")
@@ -95,7 +94,7 @@ class DepthVideoWriter:
         if mode not in ("side-by-side", "depth"):
             raise UserError(f"--video-out {mode!r}: expected side-by-side, depth or none")
         self.path, self.fps, self.mode = Path(path), float(fps), mode
-        self.tmp = self.path.with_name(f".{self.path.stem}.tmp{os.getpid()}.mp4")
+        self.tmp = temp_beside(self.path)
         self.writer = None
         self.range: tuple[float, float] | None = None
         self.count = 0
@@ -126,12 +125,10 @@ class DepthVideoWriter:
         self.writer.release()
         self.writer = None
         try:
-            check_regular_target(self.path)  # never swap a device / FIFO for the video
+            return move_into_place(self.tmp, self.path)  # never swaps a device / FIFO for the video
         except UserError:
             self.tmp.unlink(missing_ok=True)
             raise
-        os.replace(self.tmp, self.path)
-        return self.path
 
     def abort(self) -> None:
         if self.writer is not None:

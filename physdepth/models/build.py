@@ -10,7 +10,6 @@ from typing import Any
 
 from torch import nn
 
-from physdepth.errors import UserError
 from physdepth.models.physdepth import PhysDepth
 from physdepth.models.plugin import build_plugged
 
@@ -35,9 +34,6 @@ def build_model(cfg: Any, seed: int | None = None) -> nn.Module:
     else:
         model = PhysDepth(cfg.model, rca_outputs=cfg.loss.rca > 0, seed=seed,
                           rca_form=cfg.loss.rca_form, rca_g=cfg.loss.g)
-    weight = cfg.loss.rca_attach_weight
-    if weight is not None and not (isinstance(weight, (int, float)) and 0 <= weight < float("inf")):
-        raise UserError(f"loss.rca_attach_weight={weight!r}: must be a number >= 0 (or null: loss.rca)")
     warn_if_rca_inert(cfg, model)
     return model
 

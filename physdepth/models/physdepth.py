@@ -7,7 +7,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from physdepth.config import DEFAULT_PRESET, PRESETS, ModelConfig
+from physdepth.config import DEFAULT_PRESET, Config, ModelConfig, apply_preset
 from physdepth.constants import RCA_G, STRIDE
 from physdepth.errors import UserError
 from physdepth.models.decoder import AttentionBlock, DepthDecoder, init_depth_head
@@ -110,14 +110,13 @@ class PhysDepth(nn.Module):
 
 def model_config(preset: str = DEFAULT_PRESET, **overrides: Any) -> ModelConfig:
     """A ModelConfig from a preset name plus field overrides (unknown names -> UserError)."""
-    if preset not in PRESETS:
-        raise UserError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
     names = {f.name for f in dataclasses.fields(ModelConfig)}
     unknown = sorted(set(overrides) - names)
     if unknown:
         raise UserError(f"unknown model option(s) {', '.join(unknown)} "
                         f"(known: {', '.join(sorted(names))})")
-    return dataclasses.replace(ModelConfig(), **{**PRESETS[preset], "preset": preset, **overrides})
+    # the preset's fields as a run config gets them (one definition of what a preset sets)
+    return dataclasses.replace(apply_preset(Config(), preset).model, **overrides)
 
 
 def create_model(preset: str = DEFAULT_PRESET, *, seed: int | None = None,

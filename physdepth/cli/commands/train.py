@@ -9,10 +9,10 @@ from typing import Any
 
 from physdepth.config import Config, ConfigError, apply_overrides, apply_preset, load_config
 from physdepth.data import registry
-from physdepth.data.registry import default_protocol, parse_spec
+from physdepth.data.registry import parse_spec
 from physdepth.data.synth.cache import resolve_cache_dir
 from physdepth.errors import UserError
-from physdepth.evaluation.evaluate import Protocol, evaluate, format_table
+from physdepth.evaluation.evaluate import dataset_protocol, evaluate, format_table
 from physdepth.files.atomic import check_output_dir, write_json_atomic
 from physdepth.files.depthmaps import colorize_depth, save_png
 from physdepth.models.encoders import fetch_hub_weights
@@ -155,11 +155,8 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
     """
     import numpy as np
 
-
     predictor = runtime_load.load(run_dir)
-    proto_kwargs = default_protocol(cfg.data.spec)
-    proto_kwargs.setdefault("max_depth", cfg.train.eval_max_depth)
-    protocol = Protocol(split="test", **proto_kwargs)
+    protocol = dataset_protocol(cfg.data.spec, "test", default_max_depth=cfg.train.eval_max_depth)
     try:
         dataset = registry.build_dataset(cfg.data.spec, "test", cfg.data.height, cfg.data.width,
                                 with_sources=False, num_samples=cfg.data.test_samples,
