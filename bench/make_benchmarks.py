@@ -7,8 +7,8 @@ bench/benchmarks_template.md.
 
 The template is markdown; a line that is exactly ``{{name}}`` is replaced by the table ``name``
 (one function below each), built from the records only. Every table names its record file.
-Besides the standard library it uses only physdepth.experiments.seeds (the seed statistics the
-reports use, itself standard library). The experiment's tables reproduce bench/decide_report.py's
+Besides the standard library it uses physdepth.experiments.physics_report, the very report
+bench/decide_report.py prints, for the experiment's tables
 (read from bench/results/decide_summary.json, which holds the run records and references it used).
 """
 from __future__ import annotations
@@ -28,7 +28,7 @@ TEMPLATE = BENCH / "benchmarks_template.md"
 OUTPUT = ROOT / "BENCHMARKS.md"
 sys.path.insert(0, str(ROOT))                  # run from a checkout without an install
 
-from physdepth.experiments.seeds import mean_ci  # noqa: E402
+from physdepth.experiments.physics_report import format_physics_report  # noqa: E402
 
 HOST = "ResNet-18 (Monodepth2)"                       # the latency reference of candidates.json
 LITE = "mobilenetv4_conv_small + dw + PPM half"       # the `lite` preset as a candidate
@@ -318,151 +318,16 @@ def pretrain() -> list[str]:
             + table(["", "day val abs_rel before", "after"], rows))
 
 
-def _fmt(values: list, signed: bool = False) -> str:
-    values = [v for v in values if v is not None]
-    if not values:
-        return "–"
-    mean, half = mean_ci(values)
-    text = f"{mean:+.3f}" if signed else f"{mean:.3f}"
-    return text if half is None else f"{text} ± {half:.3f}"
-
-
-def _test(r: dict, split: str):
-    if split == r["condition"]:
-        return r["test"]["abs_rel"]
-    return r.get("transfer", {}).get(split, {}).get("abs_rel")
-
-
-def _d_r(r: dict):
-    return r.get("d_r", {}).get("test", {}).get("abs_rel")
-
-
-def _reference(label: str) -> str:
-    return "base (scratch)" if "(scratch)" in label else "base"
-
-
-def _bases(by_label: dict) -> dict:
-    return {name: {r["seed"]: r for r in by_label.get(name, [])} for name in ("base", "base (scratch)")}
-
-
-def _commit(r: dict):
-    return (r.get("code") or {}).get("commit")
-
-
-def _same_code(a: dict, b: dict) -> bool:
-    return _commit(a) is not None and _commit(a) == _commit(b)
-
-
-def _per_seed(rows: list, reference: dict) -> str:
-    pairs = sorted((r["seed"], r["test"]["abs_rel"] - reference[r["seed"]]) for r in rows if r["seed"] in reference)
-    return "per seed: " + ", ".join(f"s{seed} {d:+.3f}" for seed, d in pairs)
-
-
-def verdict(deltas: list, against: str = "base") -> str:
-    if len(deltas) < 2:
-        return f"one seed ({deltas[0]:+.3f}): no verdict" if deltas else "no paired seed"
-    mean, half = mean_ci(deltas)
-    if mean + half < 0:
-        return f"better than {against}: {mean:+.3f} ± {half:.3f} (interval below 0)"
-    if mean - half > 0:
-        return f"worse than {against}: {mean:+.3f} ± {half:.3f} (interval above 0)"
-    return f"not distinguishable from {against}: {mean:+.3f} ± {half:.3f} (interval spans 0)"
-
-
-def _transfer_table(cond: str, by_label: dict) -> list[str]:
-    bases = _bases(by_label)
-    out = [f"Trained on {cond}, each row minus base on the same seed, every split (95 % t-interval "
-           "of each comparison on its own, not corrected for the many comparisons):", "",
-           "| row | pairs | " + " | ".join(f"Δ {s}" for s in SPLITS) + " |",
-           "|---|---|" + "---|" * len(SPLITS)]
-    for label, rs in by_label.items():
-        ref = bases[_reference(label)]
-        paired = [r for r in rs if r["seed"] in ref]
-        if label in bases or not paired:
-            continue
-        cells = []
-        for split in SPLITS:
-            deltas = [_test(r, split) - _test(ref[r["seed"]], split) for r in paired
-                      if _test(r, split) is not None and _test(ref[r["seed"]], split) is not None]
-            cell = _fmt(deltas, signed=True)
-            if len(deltas) > 1 and verdict(deltas).startswith(("better", "worse")):
-                cell = f"**{cell}**"
-            cells.append(cell)
-        out.append(f"| {label} | {len(paired)} | " + " | ".join(cells) + " |")
-    return out + [""] if len(out) > 4 else []
-
-
-def _pooled(rows: dict) -> list[str]:
-    def pooled_deltas(label: str) -> list:
-        out = []
-        for by_label in rows.values():
-            ref = _bases(by_label)[_reference(label)]
-            out += [r["test"]["abs_rel"] - ref[r["seed"]]["test"]["abs_rel"]
-                    for r in by_label.get(label, []) if r["seed"] in ref]
-        return out
-    labels = [label for label in dict.fromkeys(lb for by in rows.values() for lb in by)
-              if label not in ("base", "base (scratch)") and sum(label in by for by in rows.values()) > 1]
-    lines = [f"- {label}, pooled over {', '.join(c for c, by in rows.items() if label in by)} "
-             f"({len(d)} pairs; not a planned test): {verdict(d, _reference(label))}"
-             for label in labels if len(d := pooled_deltas(label)) > 1]
-    return ["Pooled over the training conditions:", "", *lines, ""] if lines else []
-
-
 def experiment() -> list[str]:
     """The tables of bench/decide_report.py (physics_report.format_physics_report), from the
     records and references held in decide_summary.json and the start in pretrained_zero_shot.json."""
     summary = load("decide_summary.json")
-    shots = load("pretrained_zero_shot.json")
+    start = {c: v["test"] for c, v in load("pretrained_zero_shot.json").items()}
     refs = summary["references"]
-    start = {c: v["test"] for c, v in shots.items()}
-    rows: dict = defaultdict(lambda: defaultdict(list))
-    for r in summary["results"]:
-        if r["table"] == "physics":
-            rows[r["condition"]][r["label"]].append(r)
-    lines = ["Values are the mean over seeds ± the half-width of the 95 % t-interval (sample std, "
-             "ddof = 1); one value: one seed. Test abs_rel with median scaling, 48 test images a split. "
-             "A seed marked * resumed from a checkpoint after a break; training continues exactly "
-             "(tests/test_determinism.py), but in the runs made so far the curve logged before the break was lost. "
-             "A Δ marked † pairs runs scored by different code versions (or one with no recorded version): "
-             "not a like-for-like pair.", ""]
-    for cond, by_label in rows.items():
-        head = " | ".join(f"test {s}" for s in SPLITS)
-        lines += [f"#### Trained on {cond}", "",
-                  f"| row | seeds | {head} | d_R test ({cond}) | Cov | Δ vs base ({cond}, same seed) |",
-                  "|---|---|" + "---|" * len(SPLITS) + "---|---|---|"]
-        bases = _bases(by_label)
-        base = {seed: r["test"]["abs_rel"] for seed, r in bases["base"].items()}
-        verdicts = []
-        for label, rs in by_label.items():
-            ref_rows = bases[_reference(label)]
-            ref = {seed: r["test"]["abs_rel"] for seed, r in ref_rows.items()}
-            deltas = [r["test"]["abs_rel"] - ref[r["seed"]] for r in rs if r["seed"] in ref]
-            is_ref = label in bases
-            delta = "reference" if is_ref else (_fmt(deltas, signed=True) if deltas else "–")
-            if any(r["seed"] in ref and not _same_code(r, ref_rows[r["seed"]]) for r in rs) and not is_ref:
-                delta += " †"
-            cells = " | ".join(_fmt([_test(r, s) for r in rs]) for s in SPLITS)
-            seeds = ",".join(str(r["seed"]) + ("*" if r.get("resumed") else "") for r in sorted(rs, key=lambda r: r["seed"]))
-            cov = _fmt([r["study"]["score"] for r in rs if r["study"].get("n_scored", 1)])
-            lines.append(f"| {label} | {seeds} | {cells} | {_fmt([_d_r(r) for r in rs])} | {cov} | {delta} |")
-            if not is_ref and deltas:
-                against = _reference(label)
-                verdicts.append(f"- {label} (vs {against}): {verdict(deltas, against)}"
-                                + (f"; {_per_seed(rs, ref)}" if len(deltas) > 1 else ""))
-            if label == "base (scratch)" and any(r["seed"] in base for r in rs):
-                start_deltas = [r["test"]["abs_rel"] - base[r["seed"]] for r in rs if r["seed"] in base]
-                verdicts.append("- base (scratch) vs base from the pretrained start: "
-                                f"{verdict(start_deltas, 'the started base')}"
-                                + (f"; {_per_seed(rs, base)}" if len(start_deltas) > 1 else ""))
-        for name, ref_table in (("constant depth", refs["constant"]), ("dark-channel prior (no training)", refs["dcp"]),
-                                ("day-pretrained start, before self-supervision", start)):
-            cells = " | ".join(f"{ref_table[s]['abs_rel']:.3f}" if s in ref_table else "–" for s in SPLITS)
-            lines.append(f"| *{name}* | – | {cells} | – | – | – |")
-        lines += ["", *verdicts, ""]
-        lines += _transfer_table(cond, by_label)
+    report = format_physics_report(summary["results"], SPLITS, refs["constant"], refs["dcp"], start)
     return ([f"{record('decide_summary.json')} Per-run records: `bench/results/decide/*.json`; "
              "the day-pretrained start's scores: `bench/results/pretrained_zero_shot.json`.", ""]
-            + "\n".join(lines + _pooled(rows)).rstrip("\n").split("\n"))
+            + report.rstrip("\n").split("\n"))
 
 
 def rerun() -> list[str]:
