@@ -176,6 +176,29 @@ def synthetic() -> list[str]:
     return [f"One core (CPU time), a sample = 3 frames. {record('synthetic.json')}", ""] + table(head, rows)
 
 
+def render_speed() -> list[str]:
+    d = load("render_speed.json")
+    conds = list(dict.fromkeys(r["condition"] for r in d["results"]))
+    by = defaultdict(dict)
+    for r in d["results"]:
+        by[r["scene"]][r["condition"]] = r["samples_per_s_per_core"]
+    ratio = defaultdict(list)
+    for r in d["results"]:
+        ratio[r["scene"]].append(r["vs_canyon"])
+    rows = [[scene] + [f"{v[c]:.2f}" for c in conds] + [f"{statistics.fmean(ratio[scene]):.2f}×"]
+            for scene, v in by.items()]
+    git = d.get("git") or {}
+    loaded = " (a loaded machine: every number is low)" if d["loaded"] else ""
+    return ([f"Training samples (3 frames) per second on one core at {d['size'].replace('x', '×')}, "
+             f"from the mean CPU time of {d['results'][0]['samples']} samples in interleaved rounds, code "
+             f"{git.get('commit', '?')[:7]}{' (dirty)' if git.get('dirty') else ''}, load average "
+             f"{d['load_avg_before'][0]:.1f} before and {d['load_avg_after'][0]:.1f} after on "
+             f"{d['machine']['cores']} cores{loaded}. Goal: ≥ {d['goal_samples_per_s']:g} for every scene "
+             f"type ({met(d['slowest_samples_per_s'] >= d['goal_samples_per_s'])}: the slowest "
+             f"{d['slowest_samples_per_s']:.2f}). {record('render_speed.json')}", ""]
+            + table(["scene type"] + conds + ["time vs canyon (mean)"], rows))
+
+
 def study_cost() -> list[str]:
     d = load("study.json")
     c, s = d["config"], d["seconds_median"]
@@ -231,12 +254,16 @@ def main_job() -> list[str]:
     rows = []
     for seed, r in d["per_seed"].items():
         rows.append([seed] + [f"{r['mean'][k]:.{fmt.get(k, 3)}f}" for k in keys]
-                    + [f"{r['record']['wall_s']['train'] / 60:.0f}", r["record"]["git"]["commit"][:7]])
+                    + [f"{r['ratio']['median']:.3f}", f"{r['record']['wall_s']['train'] / 60:.0f}",
+                       r["record"]["git"]["commit"][:7]])
     o = d["over_seeds"]
     rows.append([f"mean ± std ({o['abs_rel']['n']} seeds)"]
-                + [f"{o[k]['mean']:.{fmt.get(k, 3)}f} ± {o[k]['std']:.{fmt.get(k, 3)}f}" for k in keys] + ["", ""])
-    return ([f"`{d['command']}`, {d['date']}. {record('main_job_seeds.json')}", ""]
-            + table(["seed"] + keys + ["train min", "code"], rows))
+                + [f"{o[k]['mean']:.{fmt.get(k, 3)}f} ± {o[k]['std']:.{fmt.get(k, 3)}f}" for k in keys]
+                + [f"{o['ratio_median']['mean']:.3f} ± {o['ratio_median']['std']:.3f}", "", ""])
+    threads = {r["record"].get("threads") for r in d["per_seed"].values()}
+    return ([f"`{d['command']}`, {d['date']}, torch threads {', '.join(map(str, sorted(threads)))}. "
+             f"{record('main_job_seeds.json')}", ""]
+            + table(["seed"] + keys + ["median-scaling ratio", "train min", "code"], rows))
 
 
 # --------------------------------------------------------------------------- targets
@@ -388,6 +415,7 @@ def ablation() -> list[str]:
 
 
 TABLES = {f.__name__: f for f in (machine, candidates, accuracy_latency, runtimes, train_step, presets, synthetic,
+                                  render_speed,
                                   study_cost, video_memory, demo_load, render_cache, main_job, targets, ceiling,
                                   pretrain, experiment, rerun, mu_decision, ablation)}
 PLACEHOLDER = re.compile(r"^\{\{(\w+)\}\}$")

@@ -2,7 +2,7 @@
 chromium + chromium-driver, Selenium), the browser the demo's test uses.
 
 Starts the demo as `physdepth demo [--checkpoint RUN]` would (without one: runs/physdepth, else
-the untrained model, labelled as such on the page), analyses the built-in night sample in the
+the shipped model physdepth-lite-synth), analyses the built-in night sample in the
 Image tab, moves the fog slider in the Fog lab, and saves both tabs stacked into one PNG.
 
     python bench/make_demo_screenshot.py [--checkpoint RUN] [--out docs/demo.png] [--beta 0.03]

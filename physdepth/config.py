@@ -191,14 +191,20 @@ class TrainConfig:
     predictions_to_write: int = 4
     # Convergence: the LR schedule, an EMA of the weights and
     # which weights model.safetensors holds (physdepth.training.module.lr_factor, docs/interfaces.md).
-    # The defaults keep the behaviour of earlier runs (constant LR, no EMA, the last step's
-    # weights) until an experiment picks new ones from val numbers.
+    # The defaults were picked from val numbers of the main job (lite from lite-day-synth, 600
+    # steps, seed 0): a constant LR beat cosine with warm-up, and the EMA (0.995) is what is
+    # saved and scored (docs/training.md, bench/results/recipe_main_job.json).
     schedule: str = "constant"                 # constant | step | cosine, over train.max_steps
     warmup_steps: int = 0                      # linear warm-up: step s < N runs at lr x (s+1)/N
     lr_final_ratio: float = 0.1                # the final LR as a fraction of lr (step: the factor
                                                # from 2/3 of max_steps on; cosine: the last step's)
-    ema_decay: float = 0.0                     # EMA of the weights, updated every optimiser step; 0: off
-    select: str = "last"                       # what model.safetensors holds: last | best (val abs_rel) | ema
+    # Where training starts: auto (the start shipped for the run's preset: lite-day-synth for
+    # lite; none for the others) | none (random init, or model.*_weights) | a shipped start's
+    # name | a `physdepth pretrain` folder. model.*_weights set explicitly win over the start's
+    # file for that part (physdepth.models.zoo).
+    start: str = "auto"
+    ema_decay: float = 0.995                   # EMA of the weights, updated every optimiser step; 0: off
+    select: str = "ema"                        # what model.safetensors holds: last | best (val abs_rel) | ema
 
 
 @dataclass
@@ -358,7 +364,8 @@ def _check_value(section: str, key: str, value: Any, where: str) -> None:
 def check_train(train: TrainConfig, where: str = "train") -> None:
     """Refuse train settings that contradict each other (checked once a config is complete)."""
     if train.select == "ema" and train.ema_decay == 0:
-        raise ConfigError(f"{where}.select=ema: needs train.ema_decay > 0 (0 keeps no average)")
+        raise ConfigError(f"{where}.select=ema: needs train.ema_decay > 0 (0 keeps no average; "
+                          "without an EMA choose train.select=last or best)")
 
 
 def _check_size(section: str, key: str, value: Any, where: str) -> None:

@@ -164,7 +164,7 @@ def test_scores_match_an_independent_computation(ablated) -> None:
         pred = predictor(x)
         return F.interpolate(pred, size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
 
-    refs, rhos = [], []
+    refs, curves = [], []
     for i in range(budget.eval_images):
         sample = ds[i]
         image, gt = sample["image"].numpy().astype(np.float64), sample["depth"][0].numpy()
@@ -175,14 +175,21 @@ def test_scores_match_an_independent_computation(ablated) -> None:
         assert gt.shape == image.shape[1:]
         far = np.where(np.isfinite(gt) & (gt > 0), gt, 80.0)       # holes (sky) are far
         air = np.asarray(DEFAULT_AIRLIGHT)[:, None, None]
-        errs = []
+        hazy = []
         for beta in DEFAULT_BETAS:
             t = np.exp(-beta * far)[None]
-            hazy = (image * t + air * (1 - t)).astype(np.float32)
-            errs.append(reference_metrics(predict(hazy, gt), gt, 1e-3, 80.0, None)["abs_rel"])
-        rhos.append(np.corrcoef(DEFAULT_BETAS, errs)[0, 1])
+            hazy.append(torch.from_numpy((image * t + air * (1 - t)).astype(np.float32)))
+        # The levels go through the model 4 at a time, as the ablation's study sends them.
+        depth = torch.cat([predictor(torch.stack(hazy[k:k + 4])) for k in range(0, len(hazy), 4)])
+        depth = F.interpolate(depth, size=gt.shape, mode="bilinear", align_corners=False)[:, 0].numpy()
+        curves.append([reference_metrics(d, gt, 1e-3, 80.0, None)["abs_rel"] for d in depth])
     assert res["test"]["abs_rel"] == pytest.approx(np.mean([r["abs_rel"] for r in refs]), rel=1e-4)
-    assert res["study"]["score"] == pytest.approx(float(np.mean(rhos)), abs=1e-4)
+    assert res["study"]["curve"] == pytest.approx(np.mean(curves, axis=0).tolist(), rel=1e-4)
+    # The score's tolerance is wider than the curve's: this barely trained model's AbsRel moves
+    # by only 1e-4-2e-4 over all levels, so float32 against float64 rounding moves Pearson's r
+    # by ~1e-4 (seen: 5e-5 and 2e-4 on the mean); a wrong statistic is off by far more.
+    rhos = [np.corrcoef(DEFAULT_BETAS, c)[0, 1] for c in curves]
+    assert res["study"]["score"] == pytest.approx(float(np.mean(rhos)), abs=1e-3)
     saved = json.loads((out / "ablation.json").read_text())
     assert saved["constant"]["night"]["abs_rel"] > 0
 

@@ -1202,9 +1202,25 @@ def test_lr_final_ratio_is_the_last_steps_fraction_of_lr(base_lit):
         assert cosine[-1] == pytest.approx(2e-4 * ratio)
 
 
+@covers("train.start")
+def test_start_changes_the_weights_a_run_begins_from():
+    """auto (lite's shipped day start) against none, same draw: another depth at step 0."""
+    from physdepth.models import zoo
+    depths = []
+    for start in ("none", "auto"):
+        cfg = apply_overrides(Config(), [f"train.start={start}", f"data.height={H}", f"data.width={W}"])
+        resolved, record = zoo.with_start(cfg)
+        assert (record is None) == (start == "none")
+        torch.manual_seed(0)
+        with torch.no_grad():
+            depths.append(build_model(resolved).eval()(torch.full((1, 3, H, W), 0.3)).depth)
+    assert not torch.allclose(depths[0], depths[1], rtol=0.05)
+
+
 @covers("train.ema_decay")
-def test_ema_decay_averages_the_weights_after_every_optimiser_step(base_lit):
-    assert base_lit.ema is None and base_lit.eval_model() is base_lit.model
+def test_ema_decay_averages_the_weights_after_every_optimiser_step():
+    plain = lit("train.ema_decay=0", "train.select=last")
+    assert plain.ema is None and plain.eval_model() is plain.model
     module = lit("train.ema_decay=0.5")
     module.model = copy.deepcopy(module.model)          # lit()'s network is shared: step a copy
     assert module.eval_model() is module.ema.module     # what validation scores
@@ -1225,10 +1241,11 @@ def test_ema_decay_averages_the_weights_after_every_optimiser_step(base_lit):
 
 
 @covers("train.select")
-def test_select_picks_the_weights_model_safetensors_holds(base_lit):
-    state, record = base_lit.selected_weights()                          # last: the trained weights
+def test_select_picks_the_weights_model_safetensors_holds():
+    last = lit("train.select=last")
+    state, record = last.selected_weights()                              # last: the trained weights
     assert record == {"mode": "last", "step": 0, "val_abs_rel": None}
-    assert all(torch.equal(state[k], v) for k, v in base_lit.model.state_dict().items())
+    assert all(torch.equal(state[k], v) for k, v in last.model.state_dict().items())
     best = lit("train.select=best")
     best.model = copy.deepcopy(best.model)
     best._val_scores = [0.3, 0.5]                       # one validation's per-image abs_rel

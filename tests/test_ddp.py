@@ -83,13 +83,17 @@ def test_two_process_ddp_through_the_cli(tmp_path):
     init = torch.load(out / "init0.pt", weights_only=True)
     assert w0.keys() == w1.keys() == init.keys()
     assert all(torch.equal(w0[k], w1[k]) for k in w0)                  # identical after the steps
-    assert sum(not torch.equal(w0[k], init[k]) for k in w0) > len(w0) // 2   # and they did move
-    # Rank 0 wrote the synchronised weights, and a checkpoint at the last step.
+    model_keys = [k for k in w0 if k.startswith("model.")]
+    assert sum(not torch.equal(w0[k], init[k]) for k in model_keys) > len(model_keys) // 2   # they moved
+    # Rank 0 wrote the synchronised weights (by default the EMA of them, kept alike on both
+    # ranks above), and a checkpoint at the last step.
     run = out / "run"
     ckpt = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert ckpt["global_step"] == STEPS
     saved = load_file(str(run / "model.safetensors"))
-    trained = {k.removeprefix("model."): v for k, v in w0.items()}
-    shared = [k for k in trained if k in saved]
-    assert len(shared) > len(trained) // 2
-    assert all(torch.equal(saved[k], trained[k]) for k in shared)
+    averaged = {k.removeprefix("ema.module."): v for k, v in w0.items() if k.startswith("ema.module.")}
+    assert averaged.keys() == {k.removeprefix("model.") for k in model_keys}
+    assert any(not torch.equal(averaged[k.removeprefix("model.")], w0[k]) for k in model_keys)
+    shared = [k for k in averaged if k in saved]
+    assert len(shared) > len(averaged) // 2
+    assert all(torch.equal(saved[k], averaged[k]) for k in shared)

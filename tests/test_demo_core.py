@@ -106,8 +106,9 @@ def test_depth_video_streams_side_by_side(model, tmp_path):
 
 def test_models_default_and_limits(tmp_path):
     models, notice = core.resolve_models([], default_run=tmp_path / "missing")
-    assert len(models) == 1 and models[0].untrained and "UNTRAINED" in models[0].label
-    assert "untrained" in notice and "physdepth train" in notice
+    assert len(models) == 1 and not models[0].untrained
+    assert models[0].label.startswith("physdepth-lite-synth (metric depth)")
+    assert "shipped model" in notice and "synthetic world" in notice and "physdepth train" in notice
     with pytest.raises(UserError, match="at most two"):
         core.resolve_models(["a", "b", "c"])
     assert core.parse_colour("#ff8000") == (1.0, 128 / 255, 0.0)

@@ -368,7 +368,8 @@ def test_evaluate_prints_d_r_metrics_and_runs_the_dark_channel_reference(tmp_pat
     assert 0 < dcp["abs_rel"] < 1.5 and "d_r" not in json.loads(dcp_json.read_text())
     assert main(["evaluate", "--model", "dcp", "--data", f"folder:{data}", "--no-median-scaling",
                  "--height", "32", "--width", "64", "--no-progress"]) == 2
-    assert main(["evaluate", "--data", f"folder:{data}"]) == 2              # neither model nor checkpoint
+    assert main(["evaluate", "--checkpoint", str(run), "--model", "dcp",
+                 "--data", f"folder:{data}"]) == 2                          # both: refused
 
 
 def test_study_takes_the_dark_channel_reference(tmp_path) -> None:

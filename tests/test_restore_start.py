@@ -1,6 +1,7 @@
 """The day-pretrained start lives in the git history, not the tree: scripts/restore_pretrained_start.py
 puts it back byte for byte (checked against SHA256SUMS) or writes nothing; the tracked tree stays
-within its 30 MB budget."""
+within its 30 MB budget, and the weights shipped in the package (physdepth/models/shipped: the
+lite day start and the shipped model, at most 15 MB each) within theirs."""
 from __future__ import annotations
 
 import hashlib
@@ -17,6 +18,8 @@ restore_start = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(restore_start)
 
 BUDGET_BYTES = 30 * 1000 * 1000
+SHIPPED = "physdepth/models/shipped/"
+SHIPPED_BUDGET_BYTES = 30 * 1000 * 1000
 
 
 def _git(repo: Path, *args: str) -> str:
@@ -79,6 +82,8 @@ def test_the_projects_sums_name_the_files_its_record_lists() -> None:
 
 
 def test_the_tracked_tree_fits_its_budget() -> None:
-    names = _git(ROOT, "ls-files", "-z").split("\0")
-    total = sum((ROOT / n).stat().st_size for n in names if n and (ROOT / n).is_file())
+    names = [n for n in _git(ROOT, "ls-files", "-z").split("\0") if n and (ROOT / n).is_file()]
+    total = sum((ROOT / n).stat().st_size for n in names if not n.startswith(SHIPPED))
     assert total <= BUDGET_BYTES, f"{total / 1e6:.1f} MB tracked, budget {BUDGET_BYTES / 1e6:.0f} MB"
+    shipped = sum((ROOT / n).stat().st_size for n in names if n.startswith(SHIPPED))
+    assert 0 < shipped <= SHIPPED_BUDGET_BYTES, f"{shipped / 1e6:.1f} MB of shipped weights"

@@ -304,7 +304,9 @@ def test_select_ema_saves_and_validates_the_average(runs):
     ("train.lr_final_ratio=-0.1", "train.lr_final_ratio=-0.1: must be a fraction"),
     ("train.warmup_steps=-1", "train.warmup_steps=-1: must be 0"),
     ("train.select=median", "train.select='median': must be one of last, best, ema"),
-    ("train.select=ema", "train.select=ema: needs train.ema_decay > 0"),
+    ("train.ema_decay=0", "train.select=ema: needs train.ema_decay > 0"),
+    ("train.start=/no/such/start", "train.start=/no/such/start: not auto, none, a shipped start"),
+    ("train.start=lite-day-synth", "train.start=lite-day-synth: a start for preset lite, but the run's preset is tiny"),
 ])
 def test_bad_values_are_refused_in_one_line(override, message, tmp_path, capsys):
     assert main(["train", "--out", str(tmp_path / "r"), *FLAGS, override]) == 2

@@ -308,8 +308,6 @@ def test_study_command_failure_leaves_no_files(tmp_path, monkeypatch):
             _run_study(tmp_path, monkeypatch, data, ["--model", spec])
     with pytest.raises(UserError, match="betas"):
         _run_study(tmp_path, monkeypatch, data, ["--model", "x:y", "--betas", "0.05,0"])
-    with pytest.raises(UserError, match="at least one"):
-        _run_study(tmp_path, monkeypatch, data, [])
     assert not (tmp_path / "out").exists()
 
 

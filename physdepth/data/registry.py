@@ -1,4 +1,5 @@
-"""Turn a data spec string (`synth:night`, `folder:DIR`, `kitti:DIR`, ...) into a dataset."""
+"""Turn a data spec string (`synth:night`, `synth:night+fog`, `synth:night,scenes=rural+canyon`,
+`folder:DIR`, `kitti:DIR`, ...) into a dataset."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -14,9 +15,12 @@ from physdepth.data.readers.robotcar import RobotCarDataset
 from physdepth.data.readers.triplets import number
 from physdepth.data.synth.cache import DEFAULT_MAX_GB
 from physdepth.data.synth.dataset import SyntheticDataset
+from physdepth.data.synth.mixed import SEPARATOR, MixedConditions, split_conditions
 from physdepth.errors import UserError
 
 KINDS = ("synth", "folder", "kitti", "robotcar", "nuscenes")
+# options of a synth: spec, e.g. synth:night,scenes=rural+canyon (SyntheticDataset's arguments)
+SYNTH_OPTIONS = ("scenes", "camera", "cache_dir", "cache_max_gb")
 
 
 @dataclass(frozen=True)
@@ -106,9 +110,18 @@ def build_dataset(spec: str, split: str, height: int, width: int, with_sources: 
     if parsed.kind == "synth":
         cache = {} if cache_dir is None else dict(
             cache_dir=cache_dir, cache_max_gb=DEFAULT_MAX_GB if cache_max_gb is None else cache_max_gb)
-        return SyntheticDataset(condition=parsed.location, split=split,
-                                num_samples=num_samples or 64, height=height, width=width,
-                                seed=seed, with_sources=with_sources, **{**cache, **options})
+        unknown = sorted(set(options) - set(SYNTH_OPTIONS))
+        if unknown:
+            raise UserError(f"--data {_quote(spec)}: unknown synthetic option {_quote(unknown[0])} "
+                            f"(known: {', '.join(SYNTH_OPTIONS)})")
+        common = dict(split=split, num_samples=num_samples or 64, height=height, width=width,
+                      seed=seed, with_sources=with_sources, **{**cache, **options})
+        try:
+            if SEPARATOR in parsed.location:   # synth:night+fog+rain: the conditions take turns
+                return MixedConditions(split_conditions(parsed.location), **common)
+            return SyntheticDataset(condition=parsed.location, **common)
+        except UserError as exc:
+            raise UserError(f"--data {_quote(spec)}: {exc}") from None
     reader = _reader(parsed.kind)
     try:
         return reader(parsed.location, split=split, height=height, width=width,

@@ -28,8 +28,10 @@ def clean_depth(depth: np.ndarray, where: str) -> np.ndarray:
 
 def make_sample(image: np.ndarray, sources: list[np.ndarray], K: np.ndarray,
                 distance: list[float] | None = None, depth: np.ndarray | None = None,
-                condition: str = "unknown", name: str = "") -> dict:
-    """Assemble the sample dict of docs/interfaces.md from numpy arrays (already resized)."""
+                condition: str = "unknown", name: str = "", moving: np.ndarray | None = None) -> dict:
+    """Assemble the sample dict of docs/interfaces.md from numpy arrays (already resized).
+    ``moving`` (H, W) bool, where the data knows it (the synthetic world), adds the key
+    ``moving``: pixels on moving objects, for analysis (no loss reads it)."""
     h, w = image.shape[:2]
     n_src = len(sources)
     if distance is None:
@@ -40,7 +42,7 @@ def make_sample(image: np.ndarray, sources: list[np.ndarray], K: np.ndarray,
         depth_t = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))[None]
     src = (torch.stack([to_chw(s) for s in sources]) if n_src
            else torch.zeros(0, 3, h, w))
-    return {
+    sample = {
         "image": to_chw(image),
         "sources": src,
         "K": torch.as_tensor(np.asarray(K, dtype=np.float32)),
@@ -50,3 +52,6 @@ def make_sample(image: np.ndarray, sources: list[np.ndarray], K: np.ndarray,
         "condition": condition,
         "name": name,
     }
+    if moving is not None:
+        sample["moving"] = torch.from_numpy(np.array(moving, dtype=bool))[None]     # a writable copy
+    return sample

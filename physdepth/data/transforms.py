@@ -49,9 +49,9 @@ def resize_with_K(image: np.ndarray, K: np.ndarray, height: int, width: int) -> 
 def hflip_batch(batch: dict, which: Any) -> dict:
     """Mirror the samples ``which`` (bool (B,)) of a collated training batch left-right.
 
-    Image, sources and ground truth are flipped along the width; the intrinsics follow: with
-    pixel centres at integer coordinates (physdepth.geometry), column u goes to W − 1 − u, so
-    cx → W − 1 − cx (and a skew changes sign). The scene is then the mirror image of a real one,
+    Image, sources, ground truth and the moving mask are flipped along the width; the
+    intrinsics follow: with pixel centres at integer coordinates (physdepth.geometry), column u
+    goes to W − 1 − u, so cx → W − 1 − cx (and a skew changes sign). The scene is then the mirror image of a real one,
     still consistent for self-supervision: the pose net sees mirrored motion. Distances,
     names and conditions are unchanged. Returns a new dict; the input batch is not modified.
     """
@@ -77,6 +77,8 @@ def hflip_batch(batch: dict, which: Any) -> dict:
         out["depth"] = flip(depth)
     elif isinstance(depth, (list, tuple)):  # native GT sizes that differ (collate_samples)
         out["depth"] = [d.flip(-1) if bool(f) else d for d, f in zip(depth, which.tolist())]
+    if isinstance(batch.get("moving"), torch.Tensor):
+        out["moving"] = flip(batch["moving"])
     if isinstance(batch.get("K"), torch.Tensor):
         K = batch["K"].clone()
         K[idx, 0, 2] = (w - 1) - K[idx, 0, 2]

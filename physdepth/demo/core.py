@@ -33,6 +33,7 @@ from physdepth.files.depthmaps import save_depth_outputs
 from physdepth.files.video import DepthVideoWriter, probe_video, to_browser_mp4
 from physdepth.geometry import intrinsics_from_fov
 from physdepth.models.physdepth import PhysDepth, model_config
+from physdepth.models.zoo import DEFAULT_MODEL
 from physdepth.physics.attenuation import attenuate
 from physdepth.runtime import load as runtime_load
 from physdepth.runtime.pytorch import Predictor
@@ -89,7 +90,8 @@ def untrained_model(height: int = 96, width: int = 320) -> DemoModel:
 def resolve_models(checkpoints: list[str] | None, device: str = "cpu", precision: str = "fp32",
                    default_run: Path = DEFAULT_RUN) -> tuple[list[DemoModel], str]:
     """(models, notice) for `physdepth demo`: the given checkpoints (at most two), else the default
-    run directory when it exists, else the untrained tiny model with a notice saying so."""
+    run directory when it exists, else the shipped model (zoo.DEFAULT_MODEL), with a notice
+    saying which."""
     checkpoints = list(checkpoints or [])
     if len(checkpoints) > 2:
         raise UserError(f"--checkpoint given {len(checkpoints)} times: the demo compares at most two models")
@@ -99,10 +101,10 @@ def resolve_models(checkpoints: list[str] | None, device: str = "cpu", precision
             checkpoints = [str(default_run)]
             notice = f"No --checkpoint given: using the default run `{default_run}`."
         else:
-            notice = (f"**No checkpoint.** There is no `--checkpoint` and no `{default_run}/`, so this page runs "
-                      "an **untrained** model with random weights: its depth maps show the pipeline, not "
-                      "depth. Train one with `physdepth train`, then `physdepth demo --checkpoint runs/physdepth`.")
-            return [untrained_model()], notice
+            checkpoints = [DEFAULT_MODEL]
+            notice = (f"No `--checkpoint` and no `{default_run}/`: using the shipped model `{DEFAULT_MODEL}`, "
+                      "trained on PhysDepth's synthetic world only (docs/model_card.md), not a depth "
+                      "sensor for real roads. Train your own with `physdepth train`.")
     models = []
     for ck in checkpoints:
         p = runtime_load.load(ck, device=device, precision=precision)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from physdepth.errors import UserError
 from physdepth.models.checkpoint import load_model
+from physdepth.models import zoo
 from physdepth.models.reparam import fold_reparameterizable
 from physdepth.runtime.base import PredictorBase
 from physdepth.runtime.onnxruntime import OnnxPredictor
@@ -39,15 +40,18 @@ def check_runtime(runtime: str | None, path: Path) -> str:
 
 def load(path: str | Path, device: str = "cpu", precision: str = "fp32",
          runtime: str | None = None) -> PredictorBase:
-    """Load a trained model from a run directory, a `.safetensors` / `.ckpt` file, or an
-    exported `.onnx` file (fp32 or int8, run with ONNX Runtime or OpenVINO).
+    """Load a trained model from a run directory, a `.safetensors` / `.ckpt` file, an
+    exported `.onnx` file (fp32 or int8, run with ONNX Runtime or OpenVINO), or the name of a
+    model shipped with the package (``physdepth-lite-synth``: docs/model_card.md).
 
     device: ``cpu`` (default), ``cuda`` / ``cuda:N`` or ``auto``; precision: ``fp32``, ``bf16``
     or ``fp16`` (autocast; PyTorch checkpoints only: an ONNX file runs at the precision it was
     exported with, ``predictor.precision`` says which). runtime: ``auto`` (default: PyTorch for
     checkpoints, ONNX Runtime for .onnx), ``onnxruntime`` or ``openvino`` (.onnx files, CPU;
     needs the ``openvino`` extra)."""
-    path = Path(path)
+    shipped = zoo.model_file(str(path))   # a shipped model's name, e.g. physdepth-lite-synth
+    label = str(path) if shipped is not None else None
+    path = Path(shipped or path)
     runtime = check_runtime(runtime, path)
     if runtime == "openvino" and str(device).strip().lower() == "auto":
         device = "cpu"    # OpenVINO runs on the CPU here: auto must not pick a visible GPU
@@ -66,4 +70,4 @@ def load(path: str | Path, device: str = "cpu", precision: str = "fp32",
     name = path.parent.name if path.name in ("model.safetensors", "last.ckpt") else path.stem
     if path.is_dir():
         name = path.name
-    return Predictor(model, cfg, name=name, device=device, precision=precision)
+    return Predictor(model, cfg, name=label or name, device=device, precision=precision)

@@ -28,6 +28,7 @@ from physdepth.evaluation.metrics import depth_metrics
 from physdepth.losses.objective import compute_losses, loss_config_at
 from physdepth.models.build import build_model
 from physdepth.models.checkpoint import check_resume_checkpoint, save_weights
+from physdepth.models.zoo import with_start
 from physdepth.physics import attenuation, dark_channel
 from physdepth.rng import stream_generator
 from physdepth.signals import keep_fatal_signal_handlers
@@ -583,6 +584,7 @@ def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool =
         config_from_dict(cfg.to_dict())
     except ConfigError as exc:
         raise UserError(str(exc)) from None
+    cfg, start = with_start(cfg)   # train.start: the weight files the run begins from
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     last = run_dir / "checkpoints" / "last.ckpt"
@@ -608,5 +610,6 @@ def fit(cfg: Config, run_dir: str | Path, resume: bool = False, progress: bool =
         state, selected = module.selected_weights()
         save_weights(state, cfg, out, extra={"global_step": str(trainer.global_step),
                                              "nonfinite_steps": str(module.nonfinite_total),
-                                             "selected": json.dumps(selected)})
+                                             "selected": json.dumps(selected),
+                                             "start": json.dumps(start)})
     return out

@@ -12,7 +12,7 @@ from physdepth.errors import UserError
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", action="append", default=[],
                    help="run directory, .safetensors, .ckpt or .onnx; give it twice to compare two models "
-                   "side by side (default: runs/physdepth if it exists, else an untrained model, labelled so)")
+                   "side by side (default: runs/physdepth if it exists, else the shipped model physdepth-lite-synth)")
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only; "
                    "0.0.0.0 serves everyone on the network, without authentication)")
     p.add_argument("--port", type=int, default=7860, help="port (default 7860)")

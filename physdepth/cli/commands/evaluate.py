@@ -8,12 +8,14 @@ from physdepth.cli.options import (add_protocol_arguments, build_protocol, impor
 from physdepth.errors import UserError
 from physdepth.evaluation.evaluate import evaluate, format_table
 from physdepth.files.atomic import check_output_file, write_json_atomic
+from physdepth.models.zoo import DEFAULT_MODEL
 from physdepth.runtime import load as runtime_load
 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", help="run directory, .safetensors, .ckpt or .onnx")
+    p.add_argument("--checkpoint", help="run directory, .safetensors, .ckpt, .onnx or a shipped "
+                                        f"model's name (default without --model: {DEFAULT_MODEL})")
     p.add_argument("--model", metavar="MODULE:CALLABLE",
                    help="instead of a checkpoint: a Python callable images -> depth (as in "
                         "`physdepth study`; this IMPORTS AND RUNS the named code: name only code "
@@ -29,8 +31,10 @@ def run(args: argparse.Namespace) -> int:
         check_output_file(args.json, "--json")
     if args.batch_size < 1:
         raise UserError(f"--batch-size must be >= 1, got {args.batch_size}")
-    if bool(args.checkpoint) == bool(args.model):
-        raise UserError("give exactly one of --checkpoint and --model")
+    if args.checkpoint and args.model:
+        raise UserError("give one of --checkpoint and --model, not both")
+    if not args.model:
+        args.checkpoint = args.checkpoint or DEFAULT_MODEL
     dataset = None
     if args.height and args.width:  # size known: refuse bad data before the (slow) model load
         dataset = open_dataset(args, input_size(args, []))

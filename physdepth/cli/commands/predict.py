@@ -21,6 +21,7 @@ from physdepth.files.depthmaps import colorize_depth, save_depth_outputs, save_p
 from physdepth.files.images import read_photo
 from physdepth.files.video import DepthVideoWriter, probe_video
 from physdepth.geometry import intrinsics_from_fov
+from physdepth.models.zoo import DEFAULT_MODEL
 from physdepth.runtime import load as runtime_load
 
 log = logging.getLogger(__name__)
@@ -30,7 +31,9 @@ VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, help="run directory, .safetensors, .ckpt or .onnx")
+    p.add_argument("--checkpoint", default=DEFAULT_MODEL,
+                   help=f"run directory, .safetensors, .ckpt, .onnx or a shipped model's name "
+                        f"(default {DEFAULT_MODEL}, docs/model_card.md)")
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="images, folders of images, or video files")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--ply", action="store_true", help="also write a .ply point cloud per frame")

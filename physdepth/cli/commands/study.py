@@ -13,12 +13,14 @@ from physdepth.evaluation.study import (DEFAULT_BETAS, attenuation_study, format
                                         parse_airlight, parse_betas, plot_study)
 from physdepth.files.atomic import (atomic_path, check_output_dir, check_regular_target,
                                     write_json_atomic)
+from physdepth.models.zoo import DEFAULT_MODEL
 from physdepth.runtime import load as runtime_load
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", action="append", default=[], metavar="CKPT",
-                   help="run directory, .safetensors or .ckpt (repeatable)")
+                   help="run directory, .safetensors, .ckpt or a shipped model's name (repeatable; "
+                        f"default when no model is given: {DEFAULT_MODEL})")
     p.add_argument("--onnx", action="append", default=[], metavar="FILE",
                    help="exported ONNX model (repeatable)")
     p.add_argument("--model", action="append", default=[], metavar="MODULE:CALLABLE",
@@ -50,6 +52,8 @@ def _unique(name: str, taken: dict) -> str:
 def load_models(args: argparse.Namespace) -> dict[str, Any]:
     """Every --checkpoint, --onnx and --model, by a unique display name."""
     models: dict[str, Any] = {}
+    if not (args.checkpoint or args.onnx or args.model):
+        args.checkpoint = [DEFAULT_MODEL]
     for path in [*args.checkpoint, *args.onnx]:
         pred = runtime_load.load(path)
         models[_unique(str(getattr(pred, "name", None) or Path(path).stem), models)] = pred
@@ -58,8 +62,6 @@ def load_models(args: argparse.Namespace) -> dict[str, Any]:
         module_part, _, attr = spec.rpartition(":")
         default = f"{Path(module_part).stem if module_part.endswith('.py') else module_part}:{attr}"
         models[_unique(str(getattr(fn, "name", None) or default), models)] = fn
-    if not models:
-        raise UserError("study: give at least one --checkpoint, --onnx or --model")
     return models
 
 

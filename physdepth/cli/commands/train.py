@@ -16,6 +16,7 @@ from physdepth.evaluation.evaluate import dataset_protocol, evaluate, format_tab
 from physdepth.files.atomic import check_output_dir, write_json_atomic
 from physdepth.files.depthmaps import colorize_depth, save_png
 from physdepth.models.encoders import fetch_hub_weights
+from physdepth.models.zoo import with_start
 from physdepth.runtime import load as runtime_load
 from physdepth.training.reproducibility import run_record
 
@@ -86,6 +87,9 @@ def validate(cfg: Config) -> None:
 def run(args: argparse.Namespace) -> int:
     started = time.monotonic()
     cfg = config_from_args(args)
+    # train.start resolved now: a bad one is refused before anything is written, and
+    # metrics.json records the same config (weight files included) as config.yaml
+    cfg, start = with_start(cfg)
     run_dir = check_output_dir(args.out, "--out")
     # model.*_weights=timm: download once (or find in the cache) now, so that offline without a
     # cache the run is refused before its folder is written.
@@ -100,8 +104,8 @@ def run(args: argparse.Namespace) -> int:
                   num_samples=cfg.data.train_samples, seed=cfg.train.seed,
                   cache_dir=resolve_cache_dir(cfg.data.cache_dir), cache_max_gb=cfg.data.cache_max_gb)
     print(f"physdepth train: preset {cfg.model.preset}, data {cfg.data.spec}, "
-          f"{cfg.data.width}x{cfg.data.height}, batch {cfg.data.batch_size}, {cfg.train.max_steps} steps "
-          f"→ {run_dir}")
+          f"{cfg.data.width}x{cfg.data.height}, batch {cfg.data.batch_size}, {cfg.train.max_steps} steps"
+          f"{', from ' + _start_name(start) if start else ''} → {run_dir}")
     fit_start = time.monotonic()
     try:
         weights = fit(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
@@ -130,16 +134,23 @@ def _global_step(weights: Path) -> int | None:
         return None
 
 
-def _selected(weights: Path) -> dict | None:
-    """Which weights the run saved (train.select: {"mode", "step", "val_abs_rel", ...}), from
-    the weights' metadata; None for weights written without it."""
+def _start_name(start: dict) -> str:
+    """How the first line names a start: auto by the shipped start it chose (its folder's
+    name), anything else as given (a shipped start's name or a pretrain folder)."""
+    return Path(start["folder"]).name if start["start"] == "auto" else start["start"]
+
+
+def _metadata_record(weights: Path, key: str) -> dict | None:
+    """A JSON record of the weights' metadata: "selected" (train.select: {"mode", "step",
+    "val_abs_rel", ...}) or "start" (train.start: {"start", "folder", "sha256"}); None for
+    weights written without it (or a run that started from nothing)."""
     try:
         import json
 
         from safetensors import safe_open
         with safe_open(str(weights), framework="pt") as f:
-            selected = json.loads((f.metadata() or {})["selected"])
-        return selected if isinstance(selected, dict) else None
+            value = json.loads((f.metadata() or {})[key])
+        return value if isinstance(value, dict) else None
     except (OSError, KeyError, TypeError, ValueError):
         return None
 
@@ -168,9 +179,10 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
     result = evaluate(predictor, dataset, protocol, batch_size=cfg.data.batch_size)
     print(format_table(result, protocol))
     summary = result.to_dict()
-    selected = _selected(run_dir / "model.safetensors")   # what the evaluated weights are
-    if selected is not None:
-        summary["selected"] = selected
+    for key in ("selected", "start"):   # what the evaluated weights are, where they began
+        value = _metadata_record(run_dir / "model.safetensors", key)
+        if value is not None:
+            summary[key] = value
     if record is not None:
         summary["run"] = run_record(cfg.to_dict(), threads=record["threads"], train_s=record["train_s"],
                                     total_s=time.monotonic() - record["started"],

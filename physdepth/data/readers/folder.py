@@ -8,6 +8,9 @@
                                     one value per line (line i = frame i) or "frame value" pairs
     ROOT/<sequence>/calib.json      optional per-sequence override
     ROOT/<sequence>/condition.txt   optional: day / night / fog / rain (our addition)
+    ROOT/<sequence>/moving/<frame:06d>.png  optional: 1-bit mask of pixels on moving objects
+                                    (our addition; the sample's ``moving`` key, for analysis)
+    ROOT/<sequence>/meta.json       optional: how a synthetic sequence was made (not read)
 """
 from __future__ import annotations
 
@@ -70,16 +73,29 @@ def read_calib(path: Path) -> np.ndarray:
     return K
 
 
-def read_depth_png(path: Path) -> np.ndarray:
-    """16-bit PNG (metres × 256, 0 = none) → float32 metres; PIL reads it as a PNG or not at all."""
+def _png_array(path: Path, what: str) -> np.ndarray:
+    """The pixels of a PNG (PIL reads it as a PNG or not at all); DataError naming ``what``."""
     try:
         with Image.open(path, formats=["PNG"]) as img:
-            arr = np.asarray(img)
+            return np.asarray(img)
     except (OSError, SyntaxError, ValueError) as exc:
-        raise DataError(f"{path}: cannot decode depth PNG ({exc})") from exc
+        raise DataError(f"{path}: cannot decode {what} PNG ({exc})") from exc
+
+
+def read_depth_png(path: Path) -> np.ndarray:
+    """16-bit PNG (metres × 256, 0 = none) → float32 metres; PIL reads it as a PNG or not at all."""
+    arr = _png_array(path, "depth")
     if arr.dtype not in (np.uint16, np.int32, np.uint32, np.int64):
         raise DataError(f"{path}: depth PNG must be 16-bit (metres × 256), got {arr.dtype}")
     return clean_depth(arr.astype(np.float32) / 256.0, str(path))
+
+
+def read_moving_png(path: Path) -> np.ndarray:
+    """A moving mask PNG → (H, W) bool (any non-zero pixel is moving)."""
+    arr = _png_array(path, "moving-mask")
+    if arr.ndim != 2:
+        raise DataError(f"{path}: a moving mask must be a single-channel PNG, got shape {arr.shape}")
+    return arr != 0
 
 
 def read_speed(path: Path) -> dict[int, float]:
@@ -206,7 +222,17 @@ class FolderDataset(torch.utils.data.Dataset):
             if depth.shape != (h0, w0):
                 raise DataError(f"{depth_path}: depth size {depth.shape[1]}x{depth.shape[0]} "
                                 f"differs from its image ({w0}x{h0})")
-        return make_sample(image, sources, K, distance, depth, self._condition[seq], f"{seq}/{frame:06d}")
+        moving = None
+        moving_path = self.root / seq / "moving" / f"{frame:06d}.png"
+        if moving_path.is_file():
+            mask = read_moving_png(moving_path)
+            if mask.shape != (h0, w0):
+                raise DataError(f"{moving_path}: mask size {mask.shape[1]}x{mask.shape[0]} differs from "
+                                f"its image ({w0}x{h0})")
+            # nearest neighbour: a mask stays a mask
+            moving = np.asarray(Image.fromarray(mask).resize((self.width, self.height), Image.NEAREST))
+        return make_sample(image, sources, K, distance, depth, self._condition[seq], f"{seq}/{frame:06d}",
+                           moving=moving)
 
 
 # ----------------------------------------------------------------------------------- writer
@@ -232,6 +258,14 @@ def write_frame(root: str | Path, sequence: str, frame: int, rgb: np.ndarray,
         d16 = np.clip(np.round(d * 256.0), 0, 65535).astype(np.uint16)
         write_atomic(seq_dir / "depth" / f"{frame:06d}.png",
                      lambda p: Image.fromarray(d16).save(p, format="PNG"))
+
+
+def write_moving(root: str | Path, sequence: str, frame: int, mask: np.ndarray) -> None:
+    """Write a frame's moving mask (H, W) bool as a 1-bit PNG under <sequence>/moving/."""
+    seq_dir = Path(root) / sequence / "moving"
+    seq_dir.mkdir(parents=True, exist_ok=True)
+    img = Image.fromarray(np.asarray(mask, bool))
+    write_atomic(seq_dir / f"{frame:06d}.png", lambda p: img.save(p, format="PNG"))
 
 
 def write_sequence_meta(root: str | Path, sequence: str, distances: list[float],

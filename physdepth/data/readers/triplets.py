@@ -233,6 +233,9 @@ def collate_samples(batch: list[dict]) -> dict:
     from torch.utils.data import default_collate
     if not all(isinstance(s, dict) and "depth" in s for s in batch):
         return default_collate(batch)
+    common = set.intersection(*(set(s) for s in batch))
+    if any(len(s) != len(common) for s in batch):   # an optional key (``moving``) some samples lack
+        batch = [{k: v for k, v in s.items() if k in common} for s in batch]
     shapes = {tuple(s["depth"].shape) for s in batch}
     if len(shapes) == 1:
         return default_collate(batch)

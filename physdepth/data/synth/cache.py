@@ -2,16 +2,18 @@
 
 Rendering a 96×320 sample takes about half a second on a CPU core that the training step needs
 too; reading it back takes about a millisecond. A sample is a pure function of the world's
-version and (condition, split, seed, index, size, frames), which is its key:
+version and (condition, split, seed, index, size, frames, scene types, camera), which is its key:
 
-    ROOT/<world>/<condition>-<split>-seed<S>-<H>x<W>-<F>f/<index>.npz
+    ROOT/<world>/<condition>-<split>-seed<S>-<H>x<W>-<F>f[-<scenes>-<camera>]/<index>.npz
 
+(the last part only for other scene types than the canyon, or another camera).
 ``<world>`` is ``v<WORLD_VERSION>-<digest>``: render.WORLD_VERSION (bumped by hand when
-rendering changes) and a digest of the render code (synth/render.py, synth/scene.py,
-synth/dataset.py) and of what else decides the pixels (NumPy and OpenCV versions, the machine's
-architecture and NumPy's SIMD features), so neither a forgotten bump nor another NumPy can serve
-a stale sample. Files hold the 8-bit images as uint8 (exactly the rendered float32 levels; any
-image that would not round-trip is stored as float32), depth as float32, K and the distances:
+rendering changes) and a digest of the render code (synth/render.py, scene.py, dataset.py,
+camera.py, scenes/*.py) and of what else decides the pixels (NumPy and OpenCV versions, the
+machine's architecture and NumPy's SIMD features), so neither a forgotten bump nor another NumPy
+can serve a stale sample. Files hold the 8-bit images as uint8 (exactly the rendered float32
+levels; any image that would not round-trip is stored as float32), depth as float32, K, the
+distances and the moving mask:
 a cached sample is bit-identical to a fresh render.
 
 - Writes are atomic (a uniquely named temporary file, then ``os.replace``): two DataLoader
@@ -58,7 +60,8 @@ STALE_TMP_S = 3600.0               # a temporary file this old belongs to a dead
 EVICT_TO = 0.8                     # evict down to this share of the bound
 RESCAN_EVERY = 64                  # writes between re-counting the cache (other processes write)
 _WORLD_DIR = re.compile(r"^v\d+-[0-9a-f]{12}$")
-_RENDER_CODE = ("render.py", "scene.py", "dataset.py")
+# the modules whose code decides the pixels (the scene types' package included)
+_RENDER_CODE = ("render.py", "scene.py", "dataset.py", "camera.py", "scenes/*.py")
 _LEVELS = np.float32(255.0)
 
 
@@ -96,8 +99,10 @@ def world_version() -> str:
     """``v<WORLD_VERSION>-<12 hex digits>``: the cache folder of this world (see module doc)."""
     digest = hashlib.sha256()
     here = Path(__file__).parent
-    for name in _RENDER_CODE:
-        digest.update(name.encode() + b"\0" + (here / name).read_bytes() + b"\0")
+    for pattern in _RENDER_CODE:
+        for path in sorted(here.glob(pattern)):
+            name = path.relative_to(here).as_posix()
+            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
     import cv2
     features = _numpy_cpu_features()
     digest.update(repr((np.__version__, cv2.__version__, platform.machine(), features)).encode())
@@ -121,13 +126,14 @@ def _numpy_cpu_features() -> tuple[str, ...]:
 class RenderedSample:
     """What a synthetic sample is made of (numpy, as rendered): images (H, W, 3) float32 in
     [0, 1] on 8-bit levels, sources (S, H, W, 3), depth (H, W) float32, K (3, 3) float32,
-    distance (S,) float64."""
+    distance (S,) float64, moving (H, W) bool (the target frame's moving mask)."""
 
     image: np.ndarray
     sources: np.ndarray
     depth: np.ndarray
     K: np.ndarray
     distance: np.ndarray
+    moving: np.ndarray
 
 
 def _encode_images(images: np.ndarray) -> np.ndarray:
@@ -162,6 +168,9 @@ class RenderCache:
         frames) lives."""
         group = (f"{key['condition']}-{key['split']}-seed{int(key['seed'])}-"
                  f"{int(key['height'])}x{int(key['width'])}-{int(key['frames'])}f")
+        scenes = key.get("scenes", "canyon")
+        if scenes != "canyon" or key.get("camera", "vary") != "vary":
+            group += f"-{scenes}-{key.get('camera', 'vary')}"
         return self.root / world_version() / group / f"{int(index):06d}{SUFFIX}"
 
     # ----------------------------------------------------------------- read / write
@@ -169,7 +178,8 @@ class RenderCache:
         """The sample stored at ``path``, or None when there is none or it is not a valid sample
         of that shape (then it will be rendered and replaced)."""
         shapes = {"image": (height, width, 3), "sources": (n_sources, height, width, 3),
-                  "depth": (height, width), "K": (3, 3), "distance": (n_sources,)}
+                  "depth": (height, width), "K": (3, 3), "distance": (n_sources,),
+                  "moving": (height, width)}
         # The most a valid file can hold (float32 images, .npy headers): checked before loading,
         # so a corrupted header cannot make np.load allocate gigabytes.
         limit = sum(8 * math.prod(s) + 4096 for s in shapes.values())
@@ -178,7 +188,7 @@ class RenderCache:
                 if sum(i.file_size for i in z.infolist()) > limit:
                     raise ValueError("larger than a sample of this size")
             with np.load(path, allow_pickle=False) as f:
-                arrays = {k: f[k] for k in ("image", "sources", "depth", "K", "distance")}
+                arrays = {k: f[k] for k in ("image", "sources", "depth", "K", "distance", "moving")}
         except FileNotFoundError:
             return None
         except Exception as exc:  # noqa: BLE001 - any unreadable file is a miss, never a crash
@@ -186,7 +196,8 @@ class RenderCache:
                         type(exc).__name__)
             return None
         dtypes = {"image": (np.uint8, np.float32), "sources": (np.uint8, np.float32),
-                  "depth": (np.float32,), "K": (np.float32,), "distance": (np.float64,)}
+                  "depth": (np.float32,), "K": (np.float32,), "distance": (np.float64,),
+                  "moving": (np.bool_,)}
         for name, arr in arrays.items():
             if arr.shape != shapes[name] or arr.dtype not in dtypes[name]:
                 log.warning("render cache: %s holds %s %s %s, not a sample of this size: "
@@ -197,7 +208,7 @@ class RenderCache:
         except OSError:
             pass
         return RenderedSample(_decode_images(arrays["image"]), _decode_images(arrays["sources"]),
-                              arrays["depth"], arrays["K"], arrays["distance"])
+                              arrays["depth"], arrays["K"], arrays["distance"], arrays["moving"])
 
     def store(self, path: Path, sample: RenderedSample) -> None:
         """Write ``sample`` at ``path`` atomically; a full disk or a read-only folder only logs
@@ -209,7 +220,8 @@ class RenderCache:
             with open(tmp, "wb") as f:
                 np.savez(f, image=_encode_images(sample.image), sources=_encode_images(sample.sources),
                          depth=np.asarray(sample.depth, np.float32), K=np.asarray(sample.K, np.float32),
-                         distance=np.asarray(sample.distance, np.float64))
+                         distance=np.asarray(sample.distance, np.float64),
+                         moving=np.asarray(sample.moving, bool))
             size = tmp.stat().st_size
             os.replace(tmp, path)
         except OSError as exc:

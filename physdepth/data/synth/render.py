@@ -432,6 +432,13 @@ def splat_emitters(image: np.ndarray, depth: np.ndarray, st: Street, c2w: np.nda
     """Add unresolved point emitters: radiance I·exp(−βd)/d² spread over one pixel's solid angle,
     bilinearly splatted, hidden where the depth map shows something closer."""
     pos, inten = point_emitters(st, c2w, cond)
+    return splat_points(image, depth, pos, inten, c2w, K, cond)
+
+
+def splat_points(image: np.ndarray, depth: np.ndarray, pos: np.ndarray, inten: np.ndarray,
+                 c2w: np.ndarray, K: np.ndarray, cond: Condition) -> np.ndarray:
+    """Splat point emitters at world positions ``pos`` (E, 3) with radiant intensities ``inten``
+    (E, 3) into ``image`` (see splat_emitters)."""
     if len(pos) == 0:
         return image
     h, w = depth.shape

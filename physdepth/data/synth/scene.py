@@ -325,9 +325,16 @@ _EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7
 def _screen_rects(boxes: Boxes, c2w: np.ndarray, K: np.ndarray, height: int, width: int,
                   near: float = 0.05, far: float = 250.0) -> np.ndarray:
     """Pixel rectangles (N, 4: r0, r1, c0, c1) covering each box's part in front of the camera."""
-    n = len(boxes.lo)
     bits = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], dtype=bool)
     corners = np.where(bits[None], boxes.hi[:, None], boxes.lo[:, None])          # (N, 8, 3)
+    return screen_rects(corners, c2w, K, height, width, near, far)
+
+
+def screen_rects(corners: np.ndarray, c2w: np.ndarray, K: np.ndarray, height: int, width: int,
+                 near: float = 0.05, far: float = 250.0) -> np.ndarray:
+    """Pixel rectangles (N, 4: r0, r1, c0, c1) covering the part in front of the camera of each
+    box given by its 8 world corners (N, 8, 3), in the order of _EDGES (axis-aligned or turned)."""
+    n = len(corners)
     w2c = np.linalg.inv(c2w)
     cam = corners @ w2c[:3, :3].T + w2c[:3, 3]
     a, b = cam[:, _EDGES[:, 0]], cam[:, _EDGES[:, 1]]                             # (N, 12, 3)
