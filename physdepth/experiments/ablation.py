@@ -210,6 +210,7 @@ class Budget:
     precision: str | None = None                    # Lightning precision, e.g. bf16-mixed; None: the trainer's
     workers: int = 1                                # data-loader workers per training
     render_workers: int = 1                         # processes rendering the synthetic data once
+    scenes: str = "canyon"                          # synthetic scene types of every row's data (synth: scenes=)
 
 
 # A quicker subset (`--rows core`): the main comparison on every condition, Model B, one row
@@ -255,12 +256,16 @@ def select(rows: str) -> list[Row]:
 
 
 def prepare_data(out: Path, condition: str, budget: Budget) -> Path:
-    """Render the condition's train / val / test frames once (skipped when already there)."""
-    root = out / "data" / f"{condition}-{budget.width}x{budget.height}"
+    """Render the condition's train / val / test frames of the budget's scene types once
+    (skipped when already there)."""
+    # The canyon's folder keeps its old name, so that runs recorded before scene types existed
+    # find their data again.
+    scenes = "" if budget.scenes == "canyon" else f"-{ascii_name(budget.scenes)}"
+    root = out / "data" / f"{condition}{scenes}-{budget.width}x{budget.height}"
     if not (root / "test.txt").is_file():
         write_synthetic(root, condition=condition, sequences=budget.sequences, frames=budget.frames,
                         width=budget.width, height=budget.height, seed=1000,
-                        workers=budget.render_workers)
+                        workers=budget.render_workers, scenes=budget.scenes)
     return root
 
 
@@ -275,8 +280,11 @@ def ascii_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "-", spelled).strip("-").lower()
 
 
-def _row_dir(out: Path, row: Row, seed: int) -> Path:
-    return out / "runs" / f"{ascii_name(f'{row.condition}-{row.table}-{row.label}')}-s{seed}"
+def _row_dir(out: Path, row: Row, seed: int, scenes: str = "canyon") -> Path:
+    """The run folder of a row and seed; its name is also the record's (the scene types named
+    unless the canyon, so that recorded canyon runs keep their names)."""
+    where = "" if scenes == "canyon" else f"-{scenes}"
+    return out / "runs" / f"{ascii_name(f'{row.condition}{where}-{row.table}-{row.label}')}-s{seed}"
 
 
 def _record_path(budget: Budget, run_dir: Path) -> Path | None:
@@ -336,7 +344,7 @@ def run_row(row: Row, seed: int, data_root: Path | dict, run_dir: Path, budget: 
                (run_dir / "model.safetensors").stat().st_mtime - (run_dir / "config.yaml").stat().st_mtime)
     transfer = {c: r for c, r in roots.items() if c != row.condition} if row.table in TRANSFER_TABLES else {}
     result = {"row": row.key, "table": row.table, "label": row.label, "condition": row.condition,
-              "seed": seed, "overrides": list(row.overrides), "scratch": row.scratch,
+              "scenes": budget.scenes, "seed": seed, "overrides": list(row.overrides), "scratch": row.scratch,
               "pretrained": bool(start_overrides(row, budget)), "train_seconds": round(train_s, 1),
               **score_run(run_dir, data_root, budget, transfer),
               "curve": learning_curve(run_dir), "resumed": was_resumed(run_dir),
@@ -452,7 +460,7 @@ def run_ablation(out: str | Path, rows: list[Row], budget: Budget, jobs: int = 1
         row, seed = task
         t = time.time()
         root = roots if row.table in TRANSFER_TABLES else roots[row.condition]
-        run_dir = _row_dir(out, row, seed)
+        run_dir = _row_dir(out, row, seed, budget.scenes)
         try:
             res = run_row(row, seed, root, run_dir, budget, threads)
         except Exception as err:           # one broken row must not hide the others' results

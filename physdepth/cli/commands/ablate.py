@@ -5,6 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from physdepth.data.synth.scenes import parse_scenes
 from physdepth.errors import UserError
 from physdepth.experiments import ablation
 from physdepth.experiments.ablation import RunsFailed, format_report, run_ablation, select
@@ -35,11 +36,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="where each training runs (gpu: the --jobs trainings share one card)")
     p.add_argument("--precision", help="Lightning precision of each training, e.g. bf16-mixed")
     p.add_argument("--workers", type=int, default=1, help="data-loader workers per training")
+    p.add_argument("--scenes", default="canyon",
+                   help="synthetic scene types of the rows' data: canyon, rural+canyon, mix, ...")
     p.add_argument("--record", help="folder where each finished run's result is also written, and "
                    "found again (commit it to resume on another machine)")
 
 
 def run(args: argparse.Namespace) -> int:
+    parse_scenes(args.scenes)                # an unknown scene type: refused before anything is written
     check_output_dir(args.out, "--out")  # before any training
     if args.report:
         check_output_file(args.report, "--report")
@@ -56,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     budget = ablation.Budget(steps=args.steps, height=args.height, width=args.width, seeds=seeds,
                     repeat_tables=tuple(args.repeat.split(",")), pretrained=args.pretrained,
                     val_every=args.val_every, record=args.record, accelerator=args.accelerator,
-                    precision=args.precision, workers=args.workers)
+                    precision=args.precision, workers=args.workers, scenes=args.scenes)
     try:
         results, failed = run_ablation(args.out, select(args.rows), budget, jobs=args.jobs,
                                        threads=args.threads), None
