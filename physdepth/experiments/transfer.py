@@ -62,13 +62,16 @@ def run_transfer(out: str | Path, budget: Budget, train_scenes: tuple[str, ...] 
     log(f"transfer: {len(cells)} scoring sets of {SCORE_CLIPS * (SCORE_FRAMES - 2)} images ready")
     tasks = [(scenes, cond, label, ov) for cond in conditions for scenes in train_scenes
              for label, ov in TRANSFER_ROWS]
+    # Rendered before the trainings start: two rows on one folder must not both write it.
+    roots = {(scenes, cond): prepare_data(out, cond, replace(budget, scenes=scenes))
+             for cond in conditions for scenes in train_scenes}
 
     def one(task: tuple[str, str, str, list[str]]) -> dict[str, Any]:
         scenes, cond, label, ov = task
         b = replace(budget, scenes=scenes)
         row = Row("transfer", label, tuple(ov), cond)
         run_dir = _row_dir(out, row, b.seeds[0], scenes)
-        result = run_row(row, b.seeds[0], prepare_data(out, cond, b), run_dir, b, threads)
+        result = run_row(row, b.seeds[0], roots[scenes, cond], run_dir, b, threads)
         if "scene_transfer" not in result:
             predictor = runtime_load.load(run_dir)
             result["scene_transfer"] = {k: _score(predictor, root, "test", b) for k, root in cells.items()}
