@@ -54,6 +54,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="runs folder (default runs/main-seeds; --quick: a temporary folder)")
     p.add_argument("--threads", type=int, default=0,
                    help="torch threads per run (default 0: torch's default, as on a fresh machine)")
+    p.add_argument("--data", help="the runs' --data (default: physdepth train's, synth:night)")
+    p.add_argument("--score-on", metavar="SPEC",
+                   help="also score every run on this data's test split, drawn as the run's own "
+                        "(its seed, size and test_samples): e.g. synth:night for runs trained on "
+                        "synth:night,scenes=mix, to compare them with the canyon's main job")
+    p.add_argument("--name", default="main_job_seeds",
+                   help="the record's name: bench/results/NAME.json (default main_job_seeds)")
     p.add_argument("--quick", action="store_true",
                    help="tiny budget (seconds a seed): checks the script; its temporary folder is "
                         "resumed like the real one (delete it to train again)")
@@ -71,10 +78,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def train_command(seed: int, run_dir: Path, threads: int, quick: bool, resume: bool) -> list[str]:
+def train_command(seed: int, run_dir: Path, threads: int, quick: bool, resume: bool,
+                  data: str | None = None) -> list[str]:
     """The `physdepth train` command line of one seed (the default budget unless quick)."""
     cmd = [sys.executable, "-m", "physdepth", "train", "--seed", str(seed), "--out", str(run_dir),
-           "--no-progress"]
+           "--no-progress", *(["--data", data] if data else [])]
     if threads:
         cmd += ["--threads", str(threads)]
     if resume:
@@ -82,7 +90,7 @@ def train_command(seed: int, run_dir: Path, threads: int, quick: bool, resume: b
     return cmd + (QUICK if quick else [])
 
 
-def run_seed(seed: int, run_dir: Path, threads: int, quick: bool) -> dict[str, Any]:
+def run_seed(seed: int, run_dir: Path, threads: int, quick: bool, data: str | None = None) -> dict[str, Any]:
     """Train and evaluate one seed unless its metrics.json exists; returns that metrics.json."""
     metrics = run_dir / "metrics.json"
     if metrics.is_file():
@@ -90,7 +98,7 @@ def run_seed(seed: int, run_dir: Path, threads: int, quick: bool) -> dict[str, A
         return json.loads(metrics.read_text())
     ckpts = run_dir / "checkpoints"
     resume = (ckpts / "last.ckpt").is_file()
-    cmd = train_command(seed, run_dir, threads, quick, resume)
+    cmd = train_command(seed, run_dir, threads, quick, resume, data)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     if not threads:  # a fresh machine's shell sets neither: torch then takes one thread per core
         env.pop("OMP_NUM_THREADS", None)
@@ -106,6 +114,26 @@ def run_seed(seed: int, run_dir: Path, threads: int, quick: bool) -> dict[str, A
         raise SystemExit(f"seed {seed}: physdepth train failed (rc {rc}), see {log}:\n{tail}")
     print(f"seed {seed}: done in {time.monotonic() - start:.0f} s", flush=True)
     return json.loads(metrics.read_text())
+
+
+def score_on(run_dir: Path, metrics: dict[str, Any], spec: str) -> dict[str, Any]:
+    """The run's test metrics on another dataset's test split, built as `physdepth train`
+    builds its own (the run's seed, size and test_samples; train.py's evaluate_run)."""
+    import torch
+
+    from physdepth.data import registry
+    from physdepth.evaluation.evaluate import dataset_protocol, evaluate
+    from physdepth.runtime import load as runtime_load
+    cfg = metrics["run"]["config"]
+    torch.set_num_threads(max(1, metrics["run"].get("threads") or 1))
+    dataset = registry.build_dataset(spec, "test", cfg["data"]["height"], cfg["data"]["width"],
+                                     with_sources=False, num_samples=cfg["data"]["test_samples"],
+                                     seed=cfg["train"]["seed"])
+    protocol = dataset_protocol(spec, "test", default_max_depth=cfg["train"]["eval_max_depth"])
+    result = evaluate(runtime_load.load(run_dir), dataset, protocol, batch_size=cfg["data"]["batch_size"],
+                      progress=False).to_dict()
+    return {"spec": spec, "mean": {k: result["mean"][k] for k in METRICS}, "ratio": result.get("ratio_stats"),
+            "count": result["count"]}
 
 
 def _mean_std(values: list[float]) -> dict[str, float | None]:
@@ -190,15 +218,25 @@ def describe(summary: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    per_seed = {s: run_seed(s, args.out / f"seed{s}", args.threads, args.quick) for s in args.seeds}
+    per_seed = {s: run_seed(s, args.out / f"seed{s}", args.threads, args.quick, args.data) for s in args.seeds}
     summary = summarise(per_seed)
-    payload = {"command": "physdepth train --seed N" + (" " + " ".join(QUICK) if args.quick else ""),
+    if args.score_on:
+        scored = {str(s): score_on(args.out / f"seed{s}", m, args.score_on) for s, m in per_seed.items()}
+        over = {k: _mean_std([r["mean"][k] for r in scored.values()]) for k in METRICS}
+        ratios = [r["ratio"]["median"] for r in scored.values() if r["ratio"]]
+        if ratios:
+            over["ratio_median"] = _mean_std(ratios)
+        summary["score_on"] = {"spec": args.score_on, "per_seed": scored, "over_seeds": over}
+        print(f"scored on {args.score_on}: abs_rel {over['abs_rel']['mean']:.3f} ± "
+              f"{_cell('abs_rel', over['abs_rel']['std'])}")
+    command = "physdepth train --seed N" + (f" --data {args.data}" if args.data else "")
+    payload = {"command": command + (" " + " ".join(QUICK) if args.quick else ""),
                "runs": str(args.out), "quick": args.quick, **summary}
     if args.quick:  # a check of the script, not a result: kept out of bench/results
         from physdepth.files.atomic import write_json_atomic
-        path = write_json_atomic(args.out / "main_job_seeds_quick.json", {"bench": "main_job_seeds", **payload})
+        path = write_json_atomic(args.out / f"{args.name}_quick.json", {"bench": args.name, **payload})
     else:
-        path = write_results("main_job_seeds", payload)
+        path = write_results(args.name, payload)
     print()
     print(budget_label(summary) + (" (quick check, not a result)" if args.quick else "") + ":")
     print()
