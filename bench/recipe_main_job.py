@@ -69,12 +69,14 @@ def main(argv: list[str] | None = None) -> int:
         for schedule in SCHEDULES:
             run = args.runs / f"{cond}-{schedule}-s{args.seed}"
             if not (run / "metrics.json").is_file():
-                log = open(args.runs / f"{run.name}.log", "w")
-                pending.append(subprocess.Popen(command(cond, schedule, args.seed, args.start, run), cwd=ROOT,
-                                                env=env, stdout=log, stderr=subprocess.STDOUT))
-        for proc in pending:
-            if proc.wait() != 0:
-                raise SystemExit(f"a {cond} run failed (rc {proc.returncode}); see {args.runs}/*.log")
+                log = open(args.runs / f"{run.name}.log", "w")   # closed once its run has ended
+                pending.append((log, subprocess.Popen(command(cond, schedule, args.seed, args.start, run),
+                                                      cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)))
+        for log, proc in pending:
+            rc = proc.wait()
+            log.close()
+            if rc != 0:
+                raise SystemExit(f"a {cond} run failed (rc {rc}); see {log.name}")
         for schedule in SCHEDULES:
             results[f"{cond} {schedule}"] = record(args.runs / f"{cond}-{schedule}-s{args.seed}")
     lines = ["| condition | schedule | val abs_rel (EMA, selected) | test abs_rel | median-scaling ratio |",
