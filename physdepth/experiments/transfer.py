@@ -117,6 +117,13 @@ def format_transfer(summary: dict[str, Any], metric: str = "abs_rel") -> str:
     return "\n".join(lines)
 
 
+def _portable(budget: dict[str, Any]) -> dict[str, Any]:
+    """The budget as a committed record holds it: no paths of this machine (the start is named
+    by whether there was one; the runs' records carry its checksums in their configs)."""
+    kept = {k: v for k, v in budget.items() if k not in ("record", "pretrained", "scenes")}
+    return {**kept, "pretrained": bool(budget.get("pretrained"))}
+
+
 def main(argv: list[str] | None = None) -> int:
     """`python -m physdepth.experiments.transfer`: run (or resume) the study and print its tables."""
     import argparse
@@ -144,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.report).write_text(text)
     if args.record:
         write_json_atomic(Path(args.record) / "references.json",
-                          {"score_seed": SCORE_SEED, **summary["references"]})
+                          {"score_seed": SCORE_SEED, "budget": _portable(summary["budget"]),
+                           **summary["references"]})
     return 0
 
 
