@@ -357,6 +357,28 @@ def experiment() -> list[str]:
             + report.rstrip("\n").split("\n"))
 
 
+def transfer() -> list[str]:
+    """The scene-type transfer tables (physdepth.experiments.transfer.format_transfer) from the
+    per-run records in bench/results/transfer/ and their references."""
+    from physdepth.experiments.transfer import TRANSFER_ROWS, format_transfer
+    folder = RESULTS / "transfer"
+    refs = json.loads((folder / "references.json").read_text(encoding="utf-8"))
+    runs = [json.loads(p.read_text(encoding="utf-8")) for p in sorted(folder.glob("*-s*.json"))]
+    labels = [label for label, _ in TRANSFER_ROWS]
+    # a training condition, then the canyon before the wider sets, then base before PhysDepth
+    runs.sort(key=lambda r: (r["condition"], r["scenes"] != "canyon", r["scenes"], labels.index(r["label"])))
+    codes = sorted({(r.get("code") or {}).get("commit", "?")[:7] for r in runs})
+    b = refs["budget"]
+    start = "the day-pretrained start" if all(r["pretrained"] for r in runs) else "mixed starts"
+    head = (f"{b['preset']} preset from {start}, {b['steps']} steps at {b['width']}×{b['height']}, batch "
+            f"{b['batch_size']}, seed {', '.join(sorted({str(r['seed']) for r in runs}))}, trained on "
+            f"{b['sequences']} clips of {b['frames']} frames of the named "
+            f"scene types; scored on 48 test images per scene type and condition rendered apart (seed "
+            f"{refs['score_seed']}), median scaling. Code: {', '.join(codes)}. "
+            f"Records: `bench/results/transfer/*.json`.")
+    return [head, ""] + format_transfer({"results": runs, "references": refs}).rstrip("\n").split("\n")
+
+
 def rerun() -> list[str]:
     rows = []
     for path in sorted((RESULTS / "decide-rerun").glob("*.json")):
@@ -417,7 +439,7 @@ def ablation() -> list[str]:
 TABLES = {f.__name__: f for f in (machine, candidates, accuracy_latency, runtimes, train_step, presets, synthetic,
                                   render_speed,
                                   study_cost, video_memory, demo_load, render_cache, main_job, targets, ceiling,
-                                  pretrain, experiment, rerun, mu_decision, ablation)}
+                                  pretrain, experiment, rerun, mu_decision, ablation, transfer)}
 PLACEHOLDER = re.compile(r"^\{\{(\w+)\}\}$")
 
 
