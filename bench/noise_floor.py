@@ -9,7 +9,8 @@ Two sets of records:
   seed; the local f(R) default of the time, so PhysDepth (detached) had the +PPM row's depth
   network). Most of these records predate the `code` field; the table says how many lack it.
 - after: bench/results/recipe/ (the recipe table: common random numbers, an EMA of the weights,
-  constant LR and cosine with warm-up), each record naming its code.
+  constant LR and cosine with warm-up) and the canyon rows of bench/results/transfer/ (the
+  defaults: constant LR + EMA, the trunk f(R), detached), each record naming its code.
 
 The null pair (+PPM against PhysDepth with the local f(R), detached) is exact under common
 random numbers: the two train to bit-identical depth networks (tests/test_null_pair.py), so its
@@ -51,7 +52,8 @@ def paired(records: list[dict], condition: str, row: str, reference: str, scratc
     """(seed, row − reference) of test abs_rel on the row's own condition, matched by seed."""
     def pick(label: str) -> dict[int, dict]:
         return {r["seed"]: r for r in records if r["condition"] == condition and r["label"] == label
-                and r.get("scratch", False) == scratch and (table is None or r.get("table") == table)}
+                and r.get("scratch", False) == scratch and (table is None or r.get("table") == table)
+                and r.get("scenes", "canyon") == "canyon"}
     rows, refs = pick(row), pick(reference)
     return [{"seed": s, "diff": rows[s]["test"]["abs_rel"] - refs[s]["test"]["abs_rel"],
              "code": [rows[s].get("code"), refs[s].get("code")]} for s in sorted(rows.keys() & refs.keys())]
@@ -82,6 +84,10 @@ COMPARISONS = {   # (label of the set, records folder, condition, row, reference
         (f"{cond}: PhysDepth − base, {schedule} + EMA", "recipe", cond, f"PhysDepth {schedule}",
          f"base {schedule}", False, "recipe")
         for cond in ("night", "fog") for schedule in ("constant", "cosine")
+    ] + [
+        # the transfer study's canyon rows: the defaults (constant LR + EMA, trunk f(R), detached)
+        ("night: PhysDepth − base, the defaults (transfer study, canyon)", "transfer", "night", "PhysDepth",
+         "base", False, "transfer"),
     ],
 }
 

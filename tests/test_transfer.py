@@ -92,12 +92,28 @@ def test_the_table_marks_the_scene_types_a_model_was_trained_on(studied) -> None
     text = transfer.format_transfer(summary)
     night = text.split("**Scored in night**")[1].split("**Scored in")[0]
     row = next(line for line in night.splitlines() if line.startswith("| base |"))
-    cells = [c.strip() for c in row.strip("|").split("|")][2:]
+    cells = [c.strip() for c in row.strip("|").split("|")][3:]
     marked = {s for s, c in zip(SCENE_TYPES, cells) if c.endswith("*")}
     assert marked == {"rural", "tunnel"}
     value = summary["results"][0]["scene_transfer"]["rural night"]["abs_rel"]
     assert cells[SCENE_TYPES.index("rural")] == f"{value:.3f}*"
     assert sum(line.startswith("| constant map |") for line in text.splitlines()) == len(transfer.SCORE_CONDITIONS)
+
+
+def test_seeds_of_one_model_are_one_row_with_their_mean(studied) -> None:
+    _, _, summary = studied
+    (run,) = summary["results"]
+    other = json.loads(json.dumps(run))
+    other["seed"] = 1
+    for scores in other["scene_transfer"].values():
+        scores["abs_rel"] += 0.1
+    text = transfer.format_transfer({**summary, "results": [run, other]})
+    night = text.split("**Scored in night**")[1].split("**Scored in")[0]
+    (row,) = [line for line in night.splitlines() if line.startswith("| base |")]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[2] == "2"
+    mean = run["scene_transfer"]["canyon night"]["abs_rel"] + 0.05
+    assert cells[3] == f"{mean:.3f}"
 
 
 def test_ablate_scenes_names_its_data_and_runs_apart_from_the_canyon(tmp_path) -> None:

@@ -97,22 +97,26 @@ def run_transfer(out: str | Path, budget: Budget, train_scenes: tuple[str, ...] 
 
 
 def format_transfer(summary: dict[str, Any], metric: str = "abs_rel") -> str:
-    """Markdown: one table per scored condition, a row per trained model (and the references),
-    a column per scene type; a model's own training scene types are marked *."""
+    """Markdown: one table per scored condition, a row per trained model (its seeds' mean) and
+    the references, a column per scene type; a model's own training scene types are marked *."""
     results, refs = summary["results"], summary["references"]
+    groups: dict[tuple[str, str, str], list[dict]] = {}
+    for r in results:                    # in the order given: one row per model, seeds pooled
+        groups.setdefault((r["label"], r["scenes"], r["condition"]), []).append(r)
     lines: list[str] = []
     for cond in SCORE_CONDITIONS:
-        lines += [f"**Scored in {cond}** (test {metric}; lower is better; * = a scene type it was trained on)", "",
-                  "| model | trained on | " + " | ".join(SCENE_TYPES) + " |",
-                  "|---|---|" + "---:|" * len(SCENE_TYPES)]
-        for r in results:
-            trained = set(SCENE_TYPES) if r["scenes"] == "mix" else set(r["scenes"].split("+"))
-            vals = [f"{r['scene_transfer'][cell(s, cond)][metric]:.3f}{'*' if s in trained else ''}"
-                    for s in SCENE_TYPES]
-            lines.append(f"| {r['label']} | {r['scenes']}, {r['condition']} | " + " | ".join(vals) + " |")
+        lines += [f"**Scored in {cond}** (test {metric}, the mean over seeds; lower is better; "
+                  "* = a scene type it was trained on)", "",
+                  "| model | trained on | seeds | " + " | ".join(SCENE_TYPES) + " |",
+                  "|---|---|---|" + "---:|" * len(SCENE_TYPES)]
+        for (label, scenes, trained_in), runs in groups.items():
+            trained = set(SCENE_TYPES) if scenes == "mix" else set(scenes.split("+"))
+            vals = [f"{sum(r['scene_transfer'][cell(s, cond)][metric] for r in runs) / len(runs):.3f}"
+                    f"{'*' if s in trained else ''}" for s in SCENE_TYPES]
+            lines.append(f"| {label} | {scenes}, {trained_in} | {len(runs)} | " + " | ".join(vals) + " |")
         for name, key in (("constant map", "constant"), ("dark-channel prior", "dcp")):
             vals = [f"{refs[key][cell(s, cond)][metric]:.3f}" for s in SCENE_TYPES]
-            lines.append(f"| {name} | (no training) | " + " | ".join(vals) + " |")
+            lines.append(f"| {name} | (no training) | – | " + " | ".join(vals) + " |")
         lines.append("")
     return "\n".join(lines)
 
