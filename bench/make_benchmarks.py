@@ -266,6 +266,41 @@ def main_job() -> list[str]:
             + table(["seed"] + keys + ["median-scaling ratio", "train min", "code"], rows))
 
 
+def main_job_mix() -> list[str]:
+    mix, canyon = load("main_job_seeds_mix.json"), load("main_job_seeds.json")
+    so = mix["score_on"]
+    rows = []
+    for name, d, own, on_canyon in (
+            ("canyon (the default)", canyon, canyon["over_seeds"], canyon["over_seeds"]),
+            ("mix of the five types", mix, mix["over_seeds"], so["over_seeds"])):
+        seeds = d["per_seed"]
+        codes = sorted({r["record"]["git"]["commit"][:7] for r in seeds.values()})
+        rows.append([name, len(seeds), f"{own['abs_rel']['mean']:.3f} ± {own['abs_rel']['std']:.3f}",
+                     f"{on_canyon['abs_rel']['mean']:.3f} ± {on_canyon['abs_rel']['std']:.3f}",
+                     f"{on_canyon['ratio_median']['mean']:.3f}", ", ".join(codes)])
+    return ([f"Seeds {', '.join(map(str, mix['seeds']))}, one torch thread each, two at a time; the canyon "
+             f"test split is the one each seed's canyon run is scored on. {record('main_job_seeds_mix.json', 'main_job_seeds.json')}", ""]
+            + table(["trained on", "seeds", "test abs_rel, own data", "test abs_rel, canyon night",
+                     "ratio, canyon night", "code"], rows))
+
+
+def scale_probe() -> list[str]:
+    d = load("scale_probe.json")
+    rows = []
+    for r in d["rows"]:
+        bands = [f"{v['gt_over_pred']:.2f}" if v["gt_over_pred"] is not None else "–" for v in r["ratio_by_depth"].values()]
+        pose = ([f"{r['translation_over_distance']:.2f}", f"×{r['loss_optimum_scale']:g}", f"×{r['gt_loss_optimum_scale']:g}"]
+                if "translation_over_distance" in r else ["–", "–", "–"])
+        rows.append([r["model"], r["condition"], *pose, *bands])
+    first = d["rows"][0]["ratio_by_depth"]
+    share = ", ".join(f"{k} {v['pixel_share']:.0%}" for k, v in first.items())
+    git = d.get("git") or {}
+    return ([f"Code {git.get('commit', '?')[:7]}. Share of valid pixels per band (first row): {share}. "
+             f"{record('scale_probe.json')}", ""]
+            + table(["model", "condition", "‖t̂‖ / distance", "loss optimum (its depth ×)", "loss optimum (GT depth ×)",
+                     *[f"GT / pred {k}" for k in first]], rows))
+
+
 # --------------------------------------------------------------------------- targets
 
 def targets() -> list[str]:
@@ -439,7 +474,8 @@ def ablation() -> list[str]:
 TABLES = {f.__name__: f for f in (machine, candidates, accuracy_latency, runtimes, train_step, presets, synthetic,
                                   render_speed,
                                   study_cost, video_memory, demo_load, render_cache, main_job, targets, ceiling,
-                                  pretrain, experiment, rerun, mu_decision, ablation, transfer)}
+                                  pretrain, experiment, rerun, mu_decision, ablation, transfer,
+                                  main_job_mix, scale_probe)}
 PLACEHOLDER = re.compile(r"^\{\{(\w+)\}\}$")
 
 

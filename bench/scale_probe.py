@@ -6,7 +6,8 @@ distance band, on the same frames.
     python bench/scale_probe.py physdepth-lite-synth start:lite-day-synth runs/main-seeds/seed0
 
 MODEL: a run folder, a weights file or a shipped model's name (default physdepth-lite-synth);
-start:NAME a shipped start (no pose network: the depth bands only).
+start:NAME a shipped start (no pose network: the depth bands only); LABEL=MODEL names it in the
+record (so that no path of this machine is written).
 The velocity term fixes the scale through ‖t̂‖ = distance; the photometric term ties depth to
 translation. Three readings of one clip set (val split, clean frames t−1, t, t+1):
 - ``translation_over_distance``: median ‖t̂‖ / metres travelled (1 = the velocity term holds);
@@ -38,6 +39,7 @@ from physdepth.losses.objective import photometric_term  # noqa: E402
 from physdepth.models.build import build_model  # noqa: E402
 from physdepth.models.checkpoint import load_model  # noqa: E402
 from physdepth.models.zoo import DEFAULT_MODEL, model_file, with_start  # noqa: E402
+from physdepth.training.reproducibility import git_state  # noqa: E402
 
 BANDS = ((0, 5), (5, 10), (10, 20), (20, 40), (40, 80))
 SCALES = (0.4, 0.55, 0.7, 0.85, 1.0, 1.2, 1.5, 2.0)
@@ -110,8 +112,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     rows = []
-    for name in args.models:
-        model, start = open_model(name), name.startswith("start:")
+    for given in args.models:
+        name, _, path = given.rpartition("=") if "=" in given else ("", "", given)
+        model, start = open_model(path), path.startswith("start:")
+        name = name or path
         for cond in args.conditions.split(","):
             r = {"model": name, **probe(model, cond, args.scene, args.clips, not start)}
             rows.append(r)
@@ -120,9 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             pose = (f"|t|/distance {r['translation_over_distance']:.3f}, loss optimum x{r['loss_optimum_scale']:g} "
                     f"(GT depth: x{r['gt_loss_optimum_scale']:g}); " if not start else "")
             print(f"{name} {cond}: {pose}GT/pred by depth: {bands}", flush=True)
-    path = write_results("scale_probe", {"what": __doc__.splitlines()[0], "rows": rows,
-                                         "git": __import__("physdepth.training.reproducibility",
-                                                           fromlist=["git_state"]).git_state()})
+    path = write_results("scale_probe", {"what": __doc__.splitlines()[0], "rows": rows, "git": git_state()})
     print(f"wrote {path}")
     return 0
 
