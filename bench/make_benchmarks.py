@@ -266,6 +266,25 @@ def main_job() -> list[str]:
             + table(["seed"] + keys + ["median-scaling ratio", "train min", "code"], rows))
 
 
+def noise_floor() -> list[str]:
+    d = load("noise_floor.json")
+    rows = []
+    for which, comparisons in d["sets"].items():
+        for r in comparisons:
+            if not r["n"]:
+                continue
+            pw = r.get("pairs_for_power", {})
+            rows.append([which, r["comparison"], r["n"], f"{r['mean']:+.3f}",
+                         "–" if r["sd"] is None else f"{r['sd']:.3f}", pw.get("0.03", "–"), pw.get("0.05", "–"),
+                         r.get("pairs_for_interval", "–"), ", ".join(f"{x:+.3f}" for x in r["diffs"])])
+    return ([f"Paired differences of test abs_rel (row − reference, same seed), their sample sd, and the "
+             f"pairs a row needs for 80 % power at α = 0.05 and for a 95 % interval of ±{d['half_width']}. "
+             f"Goal: paired sd ≤ {d['goal_sd']}. After common random numbers, the null pair is "
+             f"{d['null_pair_after']}. {record('noise_floor.json')}", ""]
+            + table(["set", "comparison", "pairs", "mean", "paired sd", "pairs for 0.03", "pairs for 0.05",
+                     f"pairs for ±{d['half_width']}", "differences"], rows))
+
+
 def main_job_mix() -> list[str]:
     mix, canyon = load("main_job_seeds_mix.json"), load("main_job_seeds.json")
     so = mix["score_on"]
@@ -475,7 +494,7 @@ TABLES = {f.__name__: f for f in (machine, candidates, accuracy_latency, runtime
                                   render_speed,
                                   study_cost, video_memory, demo_load, render_cache, main_job, targets, ceiling,
                                   pretrain, experiment, rerun, mu_decision, ablation, transfer,
-                                  main_job_mix, scale_probe)}
+                                  main_job_mix, scale_probe, noise_floor)}
 PLACEHOLDER = re.compile(r"^\{\{(\w+)\}\}$")
 
 

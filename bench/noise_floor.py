@@ -51,7 +51,7 @@ def paired(records: list[dict], condition: str, row: str, reference: str, scratc
            table: str | None = None) -> list[dict]:
     """(seed, row − reference) of test abs_rel on the row's own condition, matched by seed."""
     def pick(label: str) -> dict[int, dict]:
-        return {r["seed"]: r for r in records if r["condition"] == condition and r["label"] == label
+        return {r["seed"]: r for r in records if r.get("condition") == condition and r.get("label") == label
                 and r.get("scratch", False) == scratch and (table is None or r.get("table") == table)
                 and r.get("scenes", "canyon") == "canyon"}
     rows, refs = pick(row), pick(reference)
