@@ -263,7 +263,20 @@ def main_job() -> list[str]:
     threads = {r["record"].get("threads") for r in d["per_seed"].values()}
     return ([f"`{d['command']}`, {d['date']}, torch threads {', '.join(map(str, sorted(threads)))}. "
              f"{record('main_job_seeds.json')}", ""]
-            + table(["seed"] + keys + ["median-scaling ratio", "train min", "code"], rows))
+            + table(["seed"] + keys + ["median-scaling ratio", "train min", "code"], rows)
+            + ["", main_job_alone()])
+
+
+def main_job_alone() -> str:
+    """The main job's time as a fresh machine runs it: one run alone, torch's default threads."""
+    d = load("main_job_timing.json")
+    (seed, r), = d["per_seed"].items()
+    rec = r["record"]
+    return (f"Alone on the machine at torch's default thread count ({rec['threads']}), as a fresh "
+            f"machine runs it, seed {seed} trains in {rec['wall_s']['train'] / 60:.1f} min "
+            f"({rec['wall_s']['total'] / 60:.1f} min in all) and scores {r['mean']['abs_rel']:.3f} "
+            f"(ratio {r['ratio']['median']:.3f}; the thread count changes the float sums, hence the "
+            f"numbers), code {rec['git']['commit'][:7]}, {d['date']}. {record('main_job_timing.json')}")
 
 
 def noise_floor() -> list[str]:
