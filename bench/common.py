@@ -18,10 +18,13 @@ from typing import Any
 
 import torch
 
-from physdepth.training.reproducibility import cpu_model
+# This checkout's package first, before anything imports physdepth: without an install, and in a
+# second checkout (a worktree) beside an editable install of another, whose code would run instead.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from physdepth.training.reproducibility import cpu_model  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 
 def set_threads(threads: int) -> int:

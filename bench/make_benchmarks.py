@@ -330,7 +330,22 @@ def scale_probe() -> list[str]:
     return ([f"Code {git.get('commit', '?')[:7]}. Share of valid pixels per band (first row): {share}. "
              f"{record('scale_probe.json')}", ""]
             + table(["model", "condition", "‖t̂‖ / distance", "loss optimum (its depth ×)", "loss optimum (GT depth ×)",
-                     *[f"GT / pred {k}" for k in first]], rows))
+                     *[f"GT / pred {k}" for k in first]], rows)
+            + ["", probed_main_jobs()])
+
+
+def probed_main_jobs() -> str:
+    """The main-job models the probe read were trained again; say whether they are the recorded ones."""
+    parts = []
+    for name, again, recorded in (("canyon", "main_job_probe_canyon.json", "main_job_seeds.json"),
+                                  ("mix", "main_job_probe_mix.json", "main_job_seeds_mix.json")):
+        a, b = load(again)["per_seed"]["0"], load(recorded)["per_seed"]["0"]
+        same = a["mean"] == b["mean"] and a["ratio"] == b["ratio"]
+        parts.append(f"the {name} one at {a['record']['git']['commit'][:7]} scores {a['mean']['abs_rel']:.3f}, "
+                     + ("every metric equal to" if same else "unlike")
+                     + f" seed 0 of its record (trained at {b['record']['git']['commit'][:7]})")
+    return ("The main-job models (seed 0, one torch thread) were trained again for the probe: "
+            + "; ".join(parts) + ". " + record("main_job_probe_canyon.json", "main_job_probe_mix.json"))
 
 
 # --------------------------------------------------------------------------- targets
