@@ -87,12 +87,31 @@ def table(rows: Sequence[dict[str, Any]], columns: Sequence[str], title: str = "
     return "\n".join(lines)
 
 
-def write_results(name: str, payload: dict[str, Any]) -> Path:
-    """bench/results/<name>.json (atomic), with the machine description added."""
+def portable(obj: Any, folders: dict[Path, str]) -> Any:
+    """``obj`` with every string that is a path inside one of ``folders`` rewritten as that
+    folder's label joined with the rest ("" labels the checkout: repository-relative), so that
+    a record holds no path of the machine that wrote it."""
+    if isinstance(obj, dict):
+        return {k: portable(v, folders) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [portable(v, folders) for v in obj]
+    if isinstance(obj, str) and obj.startswith("/"):
+        for folder, label in folders.items():
+            if Path(obj).is_relative_to(folder):
+                rest = Path(obj).relative_to(folder).as_posix()
+                return "/".join(part for part in (label, rest) if part and part != ".") or "."
+    return obj
+
+
+def write_results(name: str, payload: dict[str, Any], folders: dict[Path, str] | None = None) -> Path:
+    """bench/results/<name>.json (atomic), with the machine description added; paths inside this
+    checkout are written repository-relative, those inside ``folders`` (e.g. a runs folder
+    outside it) as their label joined with the rest."""
     from physdepth.files.atomic import write_json_atomic
     RESULTS.mkdir(parents=True, exist_ok=True)
     payload = {"bench": name, "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"),
                **payload}
+    payload = portable(payload, {RESULTS.parents[1]: "", **(folders or {})})
     return write_json_atomic(RESULTS / f"{name}.json", payload)
 
 

@@ -236,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
         from physdepth.files.atomic import write_json_atomic
         path = write_json_atomic(args.out / f"{args.name}_quick.json", {"bench": args.name, **payload})
     else:
-        path = write_results(args.name, payload)
+        # a runs folder outside the checkout is named by its last part, not by this machine's path
+        path = write_results(args.name, payload, {args.out.resolve(): args.out.resolve().name})
     print()
     print(budget_label(summary) + (" (quick check, not a result)" if args.quick else "") + ":")
     print()

@@ -1,6 +1,7 @@
 """BENCHMARKS.md is what `python bench/make_benchmarks.py` writes from the records (no training)."""
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -25,3 +26,20 @@ def test_user_docs_cite_nothing_outside_the_repository():
             for i, line in enumerate(f.read_text(encoding="utf-8").splitlines(), 1)
             if (m := pattern.search(line))]
     assert not hits, "\n".join(hits)
+
+
+def test_records_hold_no_path_of_the_machine_that_wrote_them():
+    """Paths in bench/results are repository-relative (or named by a runs folder's last part)."""
+    absolute = re.compile(r"^/[^/\s]+/")
+
+    def paths(obj):
+        if isinstance(obj, dict):
+            yield from (p for v in obj.values() for p in paths(v))
+        elif isinstance(obj, list):
+            yield from (p for v in obj for p in paths(v))
+        elif isinstance(obj, str) and absolute.match(obj):
+            yield obj
+
+    hits = [f"{f.relative_to(ROOT)}: {p}" for f in sorted((ROOT / "bench" / "results").rglob("*.json"))
+            for p in paths(json.loads(f.read_text(encoding="utf-8")))]
+    assert not hits, "\n".join(hits[:20])
