@@ -202,6 +202,19 @@ class FolderDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.entries)
 
+    def _beside(self, seq: str, folder: str, frame: int, read, size: tuple[int, int],
+                what: str) -> np.ndarray | None:
+        """The frame's optional array in ``seq/folder/`` (depth, moving mask), checked to have its
+        image's size (an error names it ``what``); None when the file is absent."""
+        path = self.root / seq / folder / f"{frame:06d}.png"
+        if not path.is_file():
+            return None
+        array = read(path)
+        if array.shape != size:
+            raise DataError(f"{path}: {what} size {array.shape[1]}x{array.shape[0]} differs from its image "
+                            f"({size[1]}x{size[0]})")
+        return array
+
     def __getitem__(self, index: int) -> dict:
         seq, frame, img_path, src_paths = self.entries[index]
         image = load_rgb(img_path)
@@ -215,22 +228,10 @@ class FolderDataset(torch.utils.data.Dataset):
             sources.append(resize_with_K(src, K, self.height, self.width)[0])
         speed = self._speed[seq]
         distance = [speed.get(frame, math.nan), speed.get(frame + 1, math.nan)] if src_paths else []
-        depth = None
-        depth_path = self.root / seq / "depth" / f"{frame:06d}.png"
-        if depth_path.is_file():
-            depth = read_depth_png(depth_path)
-            if depth.shape != (h0, w0):
-                raise DataError(f"{depth_path}: depth size {depth.shape[1]}x{depth.shape[0]} "
-                                f"differs from its image ({w0}x{h0})")
-        moving = None
-        moving_path = self.root / seq / "moving" / f"{frame:06d}.png"
-        if moving_path.is_file():
-            mask = read_moving_png(moving_path)
-            if mask.shape != (h0, w0):
-                raise DataError(f"{moving_path}: mask size {mask.shape[1]}x{mask.shape[0]} differs from "
-                                f"its image ({w0}x{h0})")
-            # nearest neighbour: a mask stays a mask
-            moving = np.asarray(Image.fromarray(mask).resize((self.width, self.height), Image.NEAREST))
+        depth = self._beside(seq, "depth", frame, read_depth_png, (h0, w0), "depth")
+        moving = self._beside(seq, "moving", frame, read_moving_png, (h0, w0), "mask")
+        if moving is not None:  # nearest neighbour: a mask stays a mask
+            moving = np.asarray(Image.fromarray(moving).resize((self.width, self.height), Image.NEAREST))
         return make_sample(image, sources, K, distance, depth, self._condition[seq], f"{seq}/{frame:06d}",
                            moving=moving)
 

@@ -359,18 +359,23 @@ def screen_rects(corners: np.ndarray, c2w: np.ndarray, K: np.ndarray, height: in
     return rects.astype(np.int64).reshape(n, 4)
 
 
+def rect_pixels(rects: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every pixel inside each rectangle (N, 4: r0, r1, c0, c1) of an image ``width`` wide, as
+    (rectangle index, flat pixel index) pairs, rectangle by rectangle in row-major order."""
+    rh, rw = rects[:, 1] - rects[:, 0], rects[:, 3] - rects[:, 2]
+    area = np.where((rh > 0) & (rw > 0), rh * rw, 0)
+    owner = np.repeat(np.arange(len(area)), area)
+    k = np.arange(owner.size) - np.repeat(np.cumsum(area) - area, area)
+    return owner, (rects[owner, 0] + k // rw[owner]) * width + rects[owner, 2] + k % rw[owner]
+
+
 def _boxes(best: _Best, boxes: Boxes, o, d, c2w, K, height, width) -> None:
     """Slab test of every (pixel, box) pair inside the boxes' screen rectangles, all at once."""
     if len(boxes.lo) == 0:
         return
-    rects = _screen_rects(boxes, c2w, K, height, width)
-    rh, rw = rects[:, 1] - rects[:, 0], rects[:, 3] - rects[:, 2]
-    area = np.where((rh > 0) & (rw > 0), rh * rw, 0)
-    box = np.repeat(np.arange(len(area)), area)
+    box, pix = rect_pixels(_screen_rects(boxes, c2w, K, height, width), width)
     if box.size == 0:
         return
-    k = np.arange(box.size) - np.repeat(np.cumsum(area) - area, area)
-    pix = (rects[box, 0] + k // rw[box]) * width + rects[box, 2] + k % rw[box]
     # per axis, structure-of-arrays: slab distances t = (corner − o) / d
     lo, hi = (boxes.lo - o).astype(np.float32), (boxes.hi - o).astype(np.float32)
     tnear = np.full(pix.size, -np.inf, np.float32)

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from physdepth.data.synth.render import value_noise
-from physdepth.data.synth.scene import CAR, POLE, ROAD, SIDEWALK, SKY, Hits, _Best, camera_rays, screen_rects
+from physdepth.data.synth.scene import (CAR, POLE, ROAD, SIDEWALK, SKY, Hits, _Best, camera_rays, rect_pixels,
+                                        screen_rects)
 
 # material ids beyond the canyon's SKY … POLE (0–6)
 GRASS, FIELD, GRAVEL, TREE, TRUNK, HEDGE, TREELINE, HILLS, RAIL, POST, BUILDING, WALL, CEILING, \
@@ -433,14 +434,9 @@ BOX_SPLIT = 25.0     # m: boxes nearer than this are cast before the others
 def _box_pairs(best: _Best, b: OBoxes, part: np.ndarray, rects: np.ndarray, near: np.ndarray, o, d,
                width: int) -> None:
     """The slab tests of boxes ``part`` (indices into b) against their rectangles' pixels."""
-    rects = rects[part]
-    rh, rw = rects[:, 1] - rects[:, 0], rects[:, 3] - rects[:, 2]
-    area = np.where((rh > 0) & (rw > 0), rh * rw, 0)
-    local = np.repeat(np.arange(len(area)), area)
+    local, pix = rect_pixels(rects[part], width)
     if local.size == 0:
         return
-    k = np.arange(local.size) - np.repeat(np.cumsum(area) - area, area)
-    pix = (rects[local, 0] + k // rw[local]) * width + rects[local, 2] + k % rw[local]
     box = part[local]
     # t is the camera z-depth: a pixel whose nearest hit so far is nearer than a box's nearest
     # corner cannot see that box
