@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from physdepth.data.synth.dataset import write_synthetic
-from physdepth.data.synth.scenes import SCENE_TYPES
+from physdepth.data.synth.scenes import SCENE_TYPES, parse_scenes
 from physdepth.experiments.ablation import (BASE, PHYSDEPTH, Budget, Row, _row_dir, _score,
                                             constant_reference, dcp_reference, prepare_data, run_row)
 from physdepth.files.atomic import write_json_atomic
@@ -110,7 +110,7 @@ def format_transfer(summary: dict[str, Any], metric: str = "abs_rel") -> str:
                   "| model | trained on | seeds | " + " | ".join(SCENE_TYPES) + " |",
                   "|---|---|---|" + "---:|" * len(SCENE_TYPES)]
         for (label, scenes, trained_in), runs in groups.items():
-            trained = set(SCENE_TYPES) if scenes == "mix" else set(scenes.split("+"))
+            trained = set(parse_scenes(scenes))
             vals = [f"{sum(r['scene_transfer'][cell(s, cond)][metric] for r in runs) / len(runs):.3f}"
                     f"{'*' if s in trained else ''}" for s in SCENE_TYPES]
             lines.append(f"| {label} | {scenes}, {trained_in} | {len(runs)} | " + " | ".join(vals) + " |")
