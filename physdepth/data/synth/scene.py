@@ -369,6 +369,24 @@ def rect_pixels(rects: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
     return owner, (rects[owner, 0] + k // rw[owner]) * width + rects[owner, 2] + k % rw[owner]
 
 
+def slab_distances(d: list[np.ndarray], lo: list[np.ndarray], hi: list[np.ndarray]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Slab test of rays against boxes, pair by pair: per axis the ray direction ``d[ax]`` and the
+    box's faces ``lo[ax]``, ``hi[ax]`` relative to the ray's origin (float32, one entry a pair).
+    Returns (t_near, t_far, the axis through which the ray enters); a hit has t_near ≤ t_far."""
+    tnear = np.full(d[0].size, -np.inf, np.float32)
+    tfar = np.full(d[0].size, np.inf, np.float32)
+    entry = np.zeros(d[0].size, np.int8)
+    for ax in range(3):
+        inv = 1.0 / np.where(np.abs(d[ax]) < 1e-9, np.float32(1e-9), d[ax])
+        t1, t2 = lo[ax] * inv, hi[ax] * inv
+        tmin = np.minimum(t1, t2)
+        entry[tmin > tnear] = ax
+        tnear = np.maximum(tnear, tmin)
+        tfar = np.minimum(tfar, np.maximum(t1, t2))
+    return tnear, tfar, entry
+
+
 def _boxes(best: _Best, boxes: Boxes, o, d, c2w, K, height, width) -> None:
     """Slab test of every (pixel, box) pair inside the boxes' screen rectangles, all at once."""
     if len(boxes.lo) == 0:
@@ -378,17 +396,8 @@ def _boxes(best: _Best, boxes: Boxes, o, d, c2w, K, height, width) -> None:
         return
     # per axis, structure-of-arrays: slab distances t = (corner − o) / d
     lo, hi = (boxes.lo - o).astype(np.float32), (boxes.hi - o).astype(np.float32)
-    tnear = np.full(pix.size, -np.inf, np.float32)
-    tfar = np.full(pix.size, np.inf, np.float32)
-    entry = np.zeros(pix.size, np.int8)             # axis through which the ray enters
-    for ax in range(3):
-        da = d[pix, ax].astype(np.float32)
-        inv = 1.0 / np.where(np.abs(da) < 1e-9, np.float32(1e-9), da)
-        t1, t2 = lo[box, ax] * inv, hi[box, ax] * inv
-        tmin = np.minimum(t1, t2)
-        entry[tmin > tnear] = ax
-        tnear = np.maximum(tnear, tmin)
-        tfar = np.minimum(tfar, np.maximum(t1, t2))
+    tnear, tfar, entry = slab_distances([d[pix, ax].astype(np.float32) for ax in range(3)],
+                                        [lo[box, ax] for ax in range(3)], [hi[box, ax] for ax in range(3)])
     ok = (tnear <= tfar) & (tnear > 0)
     pix, box, tnear, entry = pix[ok], box[ok], tnear[ok].astype(np.float64), entry[ok]
     order = np.lexsort((tnear, pix))             # by pixel, nearest box first

@@ -25,7 +25,7 @@ import numpy as np
 
 from physdepth.data.synth.render import value_noise
 from physdepth.data.synth.scene import (CAR, POLE, ROAD, SIDEWALK, SKY, Hits, _Best, camera_rays, rect_pixels,
-                                        screen_rects)
+                                        screen_rects, slab_distances)
 
 # material ids beyond the canyon's SKY … POLE (0–6)
 GRASS, FIELD, GRAVEL, TREE, TRUNK, HEDGE, TREELINE, HILLS, RAIL, POST, BUILDING, WALL, CEILING, \
@@ -451,19 +451,9 @@ def _box_pairs(best: _Best, b: OBoxes, part: np.ndarray, rects: np.ndarray, near
     dx, dy, dz = d32[pix, 0], d32[pix, 1], d32[pix, 2]
     cyb, syb = cy.astype(np.float32)[box], sy.astype(np.float32)[box]
     dl = (cyb * dx - syb * dz, dy, syb * dx + cyb * dz)
-    tnear = np.full(pix.size, -np.inf, np.float32)
-    tfar = np.full(pix.size, np.inf, np.float32)
-    entry = np.zeros(pix.size, np.int8)
     half = b.half.astype(np.float32)
-    for ax in range(3):
-        da = dl[ax]
-        inv = 1.0 / np.where(np.abs(da) < 1e-9, np.float32(1e-9), da)
-        oa, ha = ol[box, ax], half[box, ax]
-        t1, t2 = (-ha - oa) * inv, (ha - oa) * inv
-        tmin = np.minimum(t1, t2)
-        entry[tmin > tnear] = ax
-        tnear = np.maximum(tnear, tmin)
-        tfar = np.minimum(tfar, np.maximum(t1, t2))
+    tnear, tfar, entry = slab_distances(list(dl), [-half[box, ax] - ol[box, ax] for ax in range(3)],
+                                        [half[box, ax] - ol[box, ax] for ax in range(3)])
     ok = (tnear <= tfar) & (tnear > 0)
     pix, box, tnear, entry = pix[ok], box[ok], tnear[ok].astype(np.float64), entry[ok]
     if pix.size == 0:
