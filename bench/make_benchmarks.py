@@ -276,7 +276,8 @@ def main_job_alone() -> str:
             f"machine runs it, seed {seed} trains in {rec['wall_s']['train'] / 60:.1f} min "
             f"({rec['wall_s']['total'] / 60:.1f} min in all) and scores {r['mean']['abs_rel']:.3f} "
             f"(ratio {r['ratio']['median']:.3f}; the thread count changes the float sums, hence the "
-            f"numbers), code {rec['git']['commit'][:7]}, {d['date']}. {record('main_job_timing.json')}")
+            f"numbers), code {rec['git']['commit'][:7]}, {d['date']} "
+            f"(`python bench/main_job_seeds.py --seeds 0 --name main_job_timing`). {record('main_job_timing.json')}")
 
 
 def noise_floor() -> list[str]:
@@ -344,7 +345,11 @@ def probed_main_jobs() -> str:
         parts.append(f"the {name} one at {a['record']['git']['commit'][:7]} scores {a['mean']['abs_rel']:.3f}, "
                      + ("every metric equal to" if same else "unlike")
                      + f" seed 0 of its record (trained at {b['record']['git']['commit'][:7]})")
-    return ("The main-job models (seed 0, one torch thread) were trained again for the probe: "
+    return ("The main-job models (seed 0, one torch thread) were trained again for the probe "
+            "(`python bench/main_job_seeds.py --seeds 0 --threads 1 --name main_job_probe_canyon`, and "
+            "with `--data synth:night,scenes=mix --name main_job_probe_mix`), then probed with "
+            "`python bench/scale_probe.py physdepth-lite-synth start:lite-day-synth "
+            "\"main job (canyon) s0=RUNS/seed0\" \"main job (mix) s0=RUNS/seed0\" --clips 12`: "
             + "; ".join(parts) + ". " + record("main_job_probe_canyon.json", "main_job_probe_mix.json"))
 
 
