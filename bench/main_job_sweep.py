@@ -45,6 +45,9 @@ VARIANTS: dict[str, list[str]] = {
     "lr4e-4": ["train.lr=4e-4"],
     "steps1000": ["train.max_steps=1000"],
     "velocity0.2": ["loss.velocity=0.2"],
+    # At night the near road's identity error (0.072 at 0-5 m, GT pose) is close to its error at
+    # 1.5x the true depth (0.071): a road predicted too far is masked out and gets no signal.
+    "automask-off": ["loss.automask=false"],
 }
 
 
