@@ -48,6 +48,10 @@ VARIANTS: dict[str, list[str]] = {
     # At night the near road's identity error (0.072 at 0-5 m, GT pose) is close to its error at
     # 1.5x the true depth (0.071): a road predicted too far is masked out and gets no signal.
     "automask-off": ["loss.automask=false"],
+    # Beyond 1.5x its true depth the near road's error is flat (GT pose: 0.071 0.079 0.081 0.080 at
+    # 1.5 2 3 5x): no gradient back. Coarse scales taken at their own size see a wider basin.
+    "photo-scale": ["loss.photometric_resolution=scale"],
+    "photo-scale+mask-oov": ["loss.photometric_resolution=scale", "loss.mask_out_of_view=true"],
 }
 
 

@@ -108,6 +108,11 @@ class LossConfig:
     # Leave warped pixels that land outside the source frame out of the photometric minimum
     # (Monodepth2 lets their border-padded values compete: False keeps that behaviour).
     mask_out_of_view: bool = False
+    # Where each scale's photometric error is taken: full (its disparity upsampled to the input
+    # size, Monodepth2) | scale (images and K area-downsampled to that scale's size, as SfMLearner
+    # and Monodepth v1 do: at coarse scales a pixel covers more road, so a far-off depth there
+    # still sees which way the error falls).
+    photometric_resolution: str = "full"
     rca_form: str = "exp"                      # exp | linear | quadratic
     g: float = RCA_G
     rca_detach_target: bool = True
@@ -335,6 +340,7 @@ _CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("TrainConfig", "schedule"): ("constant", "step", "cosine"),
     ("TrainConfig", "select"): ("last", "best", "ema"),
     ("LossConfig", "rca_gate"): ("none", "open", "spearman"),
+    ("LossConfig", "photometric_resolution"): ("full", "scale"),
     ("DataConfig", "augment_depth"): ("model", "gt"),
     ("DataConfig", "augment_airlight"): ("estimate", "dark"),
 }

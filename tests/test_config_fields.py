@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+import torch.nn.functional as F
 
 import physdepth
 import physdepth.training.module as train_mod
@@ -678,6 +679,37 @@ def test_mask_out_of_view_leaves_out_samples_that_land_outside_the_source():
     assert kept["warp_valid_fraction"].item() == masked["warp_valid_fraction"].item() == 0.5
     assert masked["photometric"].item() == pytest.approx(0.1, abs=1e-5)   # source 0 alone
     assert kept["photometric"].item() < 0.1 - 5e-3        # out-of-view samples won the minimum
+
+
+@covers("loss.photometric_resolution")
+def test_photometric_resolution_scale_takes_each_scales_error_at_that_scales_size():
+    target = _texture(0)
+    source = torch.roll(target, 4, dims=-1)            # source(u + 4 px) = target(u): a side step
+    tx = 4 * 10.0 / float(intrinsics(H, W)[0, 0])      # of 4 px at the scene's 10 m
+    batch, out, rot, trans = _flat_scene([source], [[tx, 0.0, 0.0]])
+    half = torch.full((1, 1, H // 2, W // 2), 14.0)      # a coarse scale 1.4x too far
+    out.depths, out.disparities = [out.depth, half], [1.0 / out.depth, 1.0 / half]
+    cfg = dict(PHOTOMETRIC_ONLY, automask=False, ssim_alpha=0.0, mask_out_of_view=True)
+    scaled = losses((batch, out, rot, trans), LossConfig(**cfg, photometric_resolution="scale"))
+    upsampled = losses((batch, out, rot, trans), LossConfig(**cfg))
+    # The same two errors by hand: full size at 10 m, and the images halved (2x2 means) with
+    # K halved, at 14 m, each as its own single-scale loss.
+    fine = SimpleNamespace(depth=out.depth, depths=[out.depth], disparities=[1.0 / out.depth], d_r=None)
+    coarse_batch = {"image": F.avg_pool2d(batch["image"], 2),
+                    "sources": F.avg_pool2d(batch["sources"].flatten(0, 1), 2)[:, None],
+                    "K": batch["K"] * torch.tensor([[0.5], [0.5], [1.0]]), "distance": batch["distance"]}
+    coarse = SimpleNamespace(depth=half, depths=[half], disparities=[1.0 / half], d_r=None)
+    at_full = losses((batch, fine, rot, trans), LossConfig(**cfg))["terms"]["photometric"].item()
+    at_half = losses((coarse_batch, coarse, rot, trans), LossConfig(**cfg))["terms"]["photometric"].item()
+    assert at_full < 1e-5                              # the true depth and motion: the images agree
+    assert at_half > 0.05                              # 1.4x too far: a 1.1 px miss at half size
+    assert scaled["terms"]["photometric"].item() == pytest.approx((at_full + at_half) / 2, abs=1e-6)
+    # full (the default) takes the coarse depth's error at full size: another number
+    assert abs(upsampled["terms"]["photometric"].item() - scaled["terms"]["photometric"].item()) > 1e-3
+    # at the true depth the halved K puts the 2 px step where the halved source has it
+    out.depths, out.disparities = [out.depth, half / 1.4], [1.0 / out.depth, 1.4 / half]
+    assert losses((batch, out, rot, trans), LossConfig(**cfg, photometric_resolution="scale"))[
+        "terms"]["photometric"].item() < 1e-5
 
 
 @covers("loss.rca_form")

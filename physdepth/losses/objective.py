@@ -54,7 +54,9 @@ def photometric_term(image: torch.Tensor, sources: torch.Tensor, K: torch.Tensor
                      translation: torch.Tensor, cfg: LossConfig,
                      min_depth: float = 0.1, max_depth: float = MAX_DEPTH,
                      noise_generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-    """Photometric loss averaged over scales, each scale's disparity upsampled to full size.
+    """Photometric loss averaged over scales: each scale's disparity upsampled to full size
+    (``cfg.photometric_resolution`` full, Monodepth2), or the images and K brought down to each
+    scale's size instead (scale: SfMLearner and Monodepth's pyramid, a wider basin per scale).
 
     Returns the loss and diagnostics (automask and warp-validity fractions at full size).
     ``noise_generator``: the automask's tie-break noise, scale after scale (None: torch's RNG).
@@ -66,26 +68,30 @@ def photometric_term(image: torch.Tensor, sources: torch.Tensor, K: torch.Tensor
     # Monodepth2 lets border-padded out-of-view samples compete; masking them is an option.
     mask_out_of_view = cfg.mask_out_of_view
 
-    target = select_channels(image, channels)
-    src = select_channels(sources, channels)
+    full_target = select_channels(image, channels)
+    full_src = select_channels(sources, channels)
     T = pose_vec_to_matrix(axisangle, translation).reshape(-1, 4, 4)
-    K_rep = K[:, None].expand(batch, num_src, 3, 3).reshape(-1, 3, 3)
-    src_flat = src.flatten(0, 1)
-    identity = None
-    if use_automask:
-        # The same for every scale: compute once (the tie-break noise is added per scale).
-        tgt_rep = target.unsqueeze(1).expand_as(src).flatten(0, 1)
-        identity = reprojection_error(src_flat, tgt_rep, alpha).view(batch, num_src, height, width)
+    at_scale = cfg.photometric_resolution == "scale"
 
     losses, diag = [], {}
+    identity, size = None, None
     for scale, disp in enumerate(disparities):
-        if disp.shape[-2:] != (height, width):
+        if not at_scale and disp.shape[-2:] != (height, width):
             disp = F.interpolate(disp, size=(height, width), mode="bilinear", align_corners=False)
+        h, w = disp.shape[-2:]
+        if (h, w) != size:      # the images and K at this size (once for "full": every scale's)
+            size = (h, w)
+            target, src, K_s = _at_size(full_target, full_src, K, h, w)
+            K_rep = K_s[:, None].expand(batch, num_src, 3, 3).reshape(-1, 3, 3)
+            src_flat = src.flatten(0, 1)
+            if use_automask:    # the tie-break noise is added per scale, in photometric_loss
+                tgt_rep = target.unsqueeze(1).expand_as(src).flatten(0, 1)
+                identity = reprojection_error(src_flat, tgt_rep, alpha).view(batch, num_src, h, w)
         depth = 1.0 / disp.clamp(1.0 / max_depth, 1.0 / min_depth)
-        depth_rep = depth[:, None].expand(batch, num_src, 1, height, width).reshape(-1, 1, height, width)
+        depth_rep = depth[:, None].expand(batch, num_src, 1, h, w).reshape(-1, 1, h, w)
         warped, valid = warp(src_flat, depth_rep, T, K_rep)
         warped = warped.view(batch, num_src, *target.shape[1:])
-        valid = valid.view(batch, num_src, 1, height, width)
+        valid = valid.view(batch, num_src, 1, h, w)
         result = photometric_loss(target, warped, src, valid=valid if mask_out_of_view else None,
                                   alpha=alpha, automask=use_automask, identity=identity,
                                   noise_generator=noise_generator)
@@ -95,6 +101,19 @@ def photometric_term(image: torch.Tensor, sources: torch.Tensor, K: torch.Tensor
             if result.automask is not None:
                 diag["automask_fraction"] = 1.0 - result.automask.float().mean().detach()
     return torch.stack(losses).mean(), diag
+
+
+def _at_size(target: torch.Tensor, sources: torch.Tensor, K: torch.Tensor, height: int,
+             width: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Target (B, C, H, W), sources (B, S, C, H, W) and K (B, 3, 3) at height × width
+    (area-averaged images; K scaled as data.transforms.scale_intrinsics does)."""
+    if target.shape[-2:] == (height, width):
+        return target, sources, K
+    sy, sx = height / target.shape[-2], width / target.shape[-1]
+    target = F.interpolate(target, size=(height, width), mode="area")
+    sources = F.interpolate(sources.flatten(0, 1), size=(height, width), mode="area").unflatten(0, sources.shape[:2])
+    scale = torch.tensor([[sx], [sy], [1.0]], dtype=K.dtype, device=K.device)
+    return target, sources, K * scale
 
 
 def smoothness_term(image: torch.Tensor, disparities: list[torch.Tensor]) -> torch.Tensor:
