@@ -43,6 +43,8 @@ VARIANTS: dict[str, list[str]] = {
     "rgb": ["loss.photometric_channels=RGB"],
     "mask-oov": ["loss.mask_out_of_view=true"],
     "lr4e-4": ["train.lr=4e-4"],
+    "lr8e-4": ["train.lr=8e-4"],
+    "lr4e-4+mask-oov": ["train.lr=4e-4", "loss.mask_out_of_view=true"],
     "steps1000": ["train.max_steps=1000"],
     "velocity0.2": ["loss.velocity=0.2"],
     # At night the near road's identity error (0.072 at 0-5 m, GT pose) is close to its error at
