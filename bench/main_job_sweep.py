@@ -47,6 +47,8 @@ VARIANTS: dict[str, list[str]] = {
     "lr4e-4+mask-oov": ["train.lr=4e-4", "loss.mask_out_of_view=true"],
     "steps1000": ["train.max_steps=1000"],
     "velocity0.2": ["loss.velocity=0.2"],
+    "steps1000+lr4e-4": ["train.max_steps=1000", "train.lr=4e-4"],
+    "steps1000+lr4e-4+mask-oov": ["train.max_steps=1000", "train.lr=4e-4", "loss.mask_out_of_view=true"],
     # At night the near road's identity error (0.072 at 0-5 m, GT pose) is close to its error at
     # 1.5x the true depth (0.071): a road predicted too far is masked out and gets no signal.
     "automask-off": ["loss.automask=false"],
