@@ -280,6 +280,23 @@ def main_job_alone() -> str:
             f"(`python bench/main_job_seeds.py --seeds 0 --name main_job_timing`). {record('main_job_timing.json')}")
 
 
+def main_job_sweep() -> list[str]:
+    """The main job's variants at one seed: val (what picked), test, ratio and the scale probe."""
+    d = load("main_job_sweep.json")
+    rows = []
+    for name, r in sorted(d["variants"].items(), key=lambda kv: kv[1]["val_abs_rel"]):
+        bands = " / ".join("–" if b["gt_over_pred"] is None else f"{b['gt_over_pred']:.2f}"
+                           for b in r["probe"]["ratio_by_depth"].values())
+        rows.append([name, " ".join(f"`{o}`" for o in r["overrides"]) or "–", f"{r['val_abs_rel']:.3f}",
+                     f"{r['test_abs_rel']:.3f}", f"{r['test_ratio_median']:.3f}",
+                     f"{r['probe']['translation_over_distance']:.2f}", bands, r["code"]["commit"][:7]])
+    return ([f"Seed {d['seed']}, one torch thread each, two at a time, sorted by val abs_rel (what picks). "
+             f"GT / pred per band of true depth and ‖t̂‖ / distance: bench/scale_probe.py on 12 night val "
+             f"clips. {record('main_job_sweep.json')}", ""]
+            + table(["variant", "overrides", "val abs_rel", "test abs_rel", "ratio", "‖t̂‖ / distance",
+                     "GT / pred 0–5 / 5–10 / 10–20 / 20–40 / 40–80 m", "code"], rows))
+
+
 def noise_floor() -> list[str]:
     d = load("noise_floor.json")
     rows = []
@@ -527,7 +544,7 @@ TABLES = {f.__name__: f for f in (machine, candidates, accuracy_latency, runtime
                                   render_speed,
                                   study_cost, video_memory, demo_load, render_cache, main_job, targets, ceiling,
                                   pretrain, experiment, rerun, mu_decision, ablation, transfer,
-                                  main_job_mix, scale_probe, noise_floor)}
+                                  main_job_mix, scale_probe, noise_floor, main_job_sweep)}
 PLACEHOLDER = re.compile(r"^\{\{(\w+)\}\}$")
 
 

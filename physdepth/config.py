@@ -107,7 +107,8 @@ class LossConfig:
     automask: bool = True
     # Leave warped pixels that land outside the source frame out of the photometric minimum
     # (Monodepth2 lets their border-padded values compete: False keeps that behaviour).
-    mask_out_of_view: bool = False
+    # On by default since the main job's sweep (bench/results/main_job_sweep.json).
+    mask_out_of_view: bool = True
     # Where each scale's photometric error is taken: full (its disparity upsampled to the input
     # size, Monodepth2) | scale (images and K area-downsampled to that scale's size, as SfMLearner
     # and Monodepth v1 do: at coarse scales a pixel covers more road, so a far-off depth there
@@ -172,10 +173,10 @@ class DataConfig:
 class TrainConfig:
     """The training engine (Lightning) settings."""
 
-    lr: float = 2e-4
+    lr: float = 4e-4
     physics_lr: float = 1e-2                   # global RCA scalars (mu, lambda, tone curve): Adam moves
                                                # a scalar ~lr a step, 2e-4 would barely move them
-    max_steps: int = 600
+    max_steps: int = 1000
     seed: int = 0
     # Torch intra-op CPU threads (0: torch's default, one per core). Part of what a run's numbers
     # depend on: the thread count changes the order of float sums, so 1 and 2 threads diverge.
@@ -196,9 +197,11 @@ class TrainConfig:
     predictions_to_write: int = 4
     # Convergence: the LR schedule, an EMA of the weights and
     # which weights model.safetensors holds (physdepth.training.module.lr_factor, docs/interfaces.md).
-    # The defaults were picked from val numbers of the main job (lite from lite-day-synth, 600
-    # steps, seed 0): a constant LR beat cosine with warm-up, and the EMA (0.995) is what is
-    # saved and scored (docs/training.md, bench/results/recipe_main_job.json).
+    # The defaults were picked from val numbers of the main job (lite from lite-day-synth, seed 0):
+    # a constant LR beat cosine with warm-up, and the EMA (0.995) is what is saved and scored
+    # (600 steps, bench/results/recipe_main_job.json); then 1000 steps at LR 4e-4 with out-of-view
+    # samples masked beat 600 at 2e-4, val 0.233 against 0.328 (bench/results/main_job_sweep.json;
+    # docs/training.md).
     schedule: str = "constant"                 # constant | step | cosine, over train.max_steps
     warmup_steps: int = 0                      # linear warm-up: step s < N runs at lr x (s+1)/N
     lr_final_ratio: float = 0.1                # the final LR as a fraction of lr (step: the factor

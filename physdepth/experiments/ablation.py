@@ -203,6 +203,10 @@ class Budget:
     extra: tuple[str, ...] = field(default_factory=tuple)
     pretrained: str | None = None                   # a `physdepth pretrain` folder: the start of non-scratch rows
     val_every: int = 0                              # validation (learning curve) interval; 0: trainer default
+    # The experiment's recipe, measured at its own budget (noise floor, transfer study): the LR
+    # and the out-of-view handling it was run with before the main job's defaults moved to
+    # 4e-4 and masking (bench/results/main_job_sweep.json, picked at the main job's budget only).
+    recipe: tuple[str, ...] = ("train.lr=2e-4", "loss.mask_out_of_view=false")
     record: str | None = None                       # folder of committed per-run results (resume across machines)
     preset: str = "tiny"                            # every row's model preset, whatever `physdepth train`'s default:
                                                     # the recorded tables and the pretrained start are tiny's
@@ -308,7 +312,7 @@ def train_command(row: Row, seed: int, data_root: Path, run_dir: Path, budget: B
            *(["--precision", budget.precision] if budget.precision else []),
            f"train.checkpoint_every={max(50, budget.steps // 4)}", f"data.num_workers={budget.workers}",
            f"train.val_every={budget.val_every}", f"model.preset={budget.preset}",
-           *start_overrides(row, budget),
+           *start_overrides(row, budget), *budget.recipe,
            *row.overrides, *budget.extra]
     if (run_dir / "checkpoints" / "last.ckpt").is_file() and not (run_dir / "model.safetensors").is_file():
         cmd.append("--resume")
