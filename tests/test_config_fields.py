@@ -34,7 +34,7 @@ import torch.nn.functional as F
 import physdepth
 import physdepth.training.module as train_mod
 from physdepth.models.build import build_model
-from physdepth.config import Config, LossConfig, apply_overrides, config_from_dict
+from physdepth.config import Config, LossConfig, TrainConfig, apply_overrides, config_from_dict
 from physdepth.data.synth.dataset import SyntheticDataset, intrinsics
 from physdepth.data.transforms import hflip_batch
 from physdepth.data.readers.triplets import collate_samples
@@ -674,8 +674,8 @@ def test_mask_out_of_view_leaves_out_samples_that_land_outside_the_source():
     # lands outside it (border-padded values of another texture)
     scene = _flat_scene([target + 0.1, _texture(1)], [[0.0, 0.0, 0.0], [1000.0, 0.0, 0.0]])
     cfg = dict(PHOTOMETRIC_ONLY, automask=False, ssim_alpha=0.0)       # pure L1
-    kept = losses(scene, LossConfig(**cfg))["terms"]
-    masked = losses(scene, LossConfig(**cfg, mask_out_of_view=True))["terms"]
+    kept = losses(scene, LossConfig(**cfg, mask_out_of_view=False))["terms"]
+    masked = losses(scene, LossConfig(**cfg))["terms"]               # the default
     assert kept["warp_valid_fraction"].item() == masked["warp_valid_fraction"].item() == 0.5
     assert masked["photometric"].item() == pytest.approx(0.1, abs=1e-5)   # source 0 alone
     assert kept["photometric"].item() < 0.1 - 5e-3        # out-of-view samples won the minimum
@@ -689,7 +689,7 @@ def test_photometric_resolution_scale_takes_each_scales_error_at_that_scales_siz
     batch, out, rot, trans = _flat_scene([source], [[tx, 0.0, 0.0]])
     half = torch.full((1, 1, H // 2, W // 2), 14.0)      # a coarse scale 1.4x too far
     out.depths, out.disparities = [out.depth, half], [1.0 / out.depth, 1.0 / half]
-    cfg = dict(PHOTOMETRIC_ONLY, automask=False, ssim_alpha=0.0, mask_out_of_view=True)
+    cfg = dict(PHOTOMETRIC_ONLY, automask=False, ssim_alpha=0.0)       # out-of-view masked: the default
     scaled = losses((batch, out, rot, trans), LossConfig(**cfg, photometric_resolution="scale"))
     upsampled = losses((batch, out, rot, trans), LossConfig(**cfg))
     # The same two errors by hand: full size at 10 m, and the images halved (2x2 means) with
@@ -865,7 +865,7 @@ def test_batch_size_sets_the_loaders_and_the_validation_batches(tmp_path, base_l
     default = with_trainer(base_lit, tmp_path)
     three = with_trainer(lit("data.batch_size=3"), tmp_path)
     assert (default.train_dataloader().batch_size, three.train_dataloader().batch_size) == (4, 3)
-    assert len(three.train_dataloader().sampler) == 600 * 3          # max_steps batches
+    assert len(three.train_dataloader().sampler) == 1000 * 3         # max_steps batches
     assert three.val_dataloader().batch_size == 3
     assert (default.trainer.limit_val_batches, three.trainer.limit_val_batches) == (16, 22)   # ceil(64 / bs)
 
@@ -1043,7 +1043,7 @@ def same_sample_dict(a: dict, b: dict) -> bool:
 # ============================================================================ train
 @covers("train.lr")
 def test_lr_is_the_rate_of_the_network_weights(base_lit):
-    assert base_lit.configure_optimizers()["optimizer"].param_groups[0]["lr"] == 2e-4
+    assert base_lit.configure_optimizers()["optimizer"].param_groups[0]["lr"] == 4e-4
     groups = lit("train.lr=1e-3").configure_optimizers()["optimizer"].param_groups
     assert groups[0]["lr"] == 1e-3 and groups[1]["lr"] == 1e-2
     assert len(groups[0]["params"]) > 100
@@ -1055,12 +1055,12 @@ def test_physics_lr_is_the_rate_of_the_rca_scalars(base_lit):
     default = base_lit.configure_optimizers()["optimizer"].param_groups
     assert {id(p) for p in default[1]["params"]} == physics and default[1]["lr"] == 1e-2
     groups = lit("train.physics_lr=0.5").configure_optimizers()["optimizer"].param_groups
-    assert groups[1]["lr"] == 0.5 and groups[0]["lr"] == 2e-4
+    assert groups[1]["lr"] == 0.5 and groups[0]["lr"] == 4e-4
 
 
 @covers("train.max_steps")
 def test_max_steps_ends_the_run_and_sizes_the_sampler(tmp_path, base_lit):
-    assert trainer(small_config(), tmp_path).max_steps == 600
+    assert trainer(small_config(), tmp_path).max_steps == 1000
     module = with_trainer(lit("train.max_steps=7"), tmp_path)
     assert module.trainer.max_steps == 7
     assert module.trainer.val_check_interval == 7                  # min(max_steps, 10 x 100)
@@ -1113,12 +1113,12 @@ def test_deterministic_switches_torchs_deterministic_algorithms(tmp_path):
 def test_checkpoint_every_sets_the_checkpoint_interval(tmp_path):
     default, every7 = trainer(small_config(), tmp_path), trainer(small_config("train.checkpoint_every=7"), tmp_path)
     assert (default.checkpoint_callback._every_n_train_steps, every7.checkpoint_callback._every_n_train_steps) == (100, 7)
-    assert (default.val_check_interval, every7.val_check_interval) == (600, 70)   # val_every 0: 10x
+    assert (default.val_check_interval, every7.val_check_interval) == (1000, 70)  # val_every 0: 10x
 
 
 @covers("train.val_every")
 def test_val_every_sets_the_validation_interval(tmp_path):
-    assert trainer(small_config(), tmp_path).val_check_interval == 600
+    assert trainer(small_config(), tmp_path).val_check_interval == 1000
     assert trainer(small_config("train.val_every=5"), tmp_path).val_check_interval == 5
 
 
@@ -1159,7 +1159,7 @@ def test_devices_sets_the_process_count_and_the_samplers_world(tmp_path):
     two = with_trainer(lit("train.accelerator=cpu", "train.devices=2"), tmp_path)   # a string, as on the CLI
     assert (one.trainer.num_devices, two.trainer.num_devices) == (1, 2)
     sampler = two.train_dataloader().sampler
-    assert (one.train_dataloader().sampler.world, sampler.world, sampler.total) == (1, 2, 600 * 4 * 2)
+    assert (one.train_dataloader().sampler.world, sampler.world, sampler.total) == (1, 2, 1000 * 4 * 2)
 
 
 @covers("train.strategy")
@@ -1215,23 +1215,24 @@ def _lrs(module: train_mod.PhysDepthModule, steps: int) -> list[float]:
 
 @covers("train.schedule")
 def test_schedule_decays_the_lr_over_max_steps(base_lit):
-    assert _lrs(lit("train.max_steps=3"), 3) == [2e-4] * 3                      # constant
+    lr = TrainConfig().lr
+    assert _lrs(lit("train.max_steps=3"), 3) == [lr] * 3                        # constant
     step = _lrs(lit("train.max_steps=3", "train.schedule=step"), 3)             # x0.1 from step 2
-    assert step == pytest.approx([2e-4, 2e-4, 2e-5])
+    assert step == pytest.approx([lr, lr, lr / 10])
     cosine = _lrs(lit("train.max_steps=3", "train.schedule=cosine"), 3)
-    assert cosine == pytest.approx([2e-4, 2e-4 * 0.55, 2e-5])
+    assert cosine == pytest.approx([lr, lr * 0.55, lr / 10])
 
 
 @covers("train.warmup_steps")
 def test_warmup_steps_ramp_the_lr_up_linearly(base_lit):
-    assert _lrs(lit("train.max_steps=4", "train.warmup_steps=2"), 4) == pytest.approx([1e-4, 2e-4, 2e-4, 2e-4])
+    assert _lrs(lit("train.max_steps=4", "train.warmup_steps=2"), 4) == pytest.approx([TrainConfig().lr * f for f in (0.5, 1, 1, 1)])
 
 
 @covers("train.lr_final_ratio")
 def test_lr_final_ratio_is_the_last_steps_fraction_of_lr(base_lit):
     for ratio in (0.1, 0.5):
         cosine = _lrs(lit("train.max_steps=3", "train.schedule=cosine", f"train.lr_final_ratio={ratio}"), 3)
-        assert cosine[-1] == pytest.approx(2e-4 * ratio)
+        assert cosine[-1] == pytest.approx(TrainConfig().lr * ratio)
 
 
 @covers("train.start")

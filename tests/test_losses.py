@@ -349,7 +349,7 @@ def test_out_of_view_masking_changes_only_out_of_view_pixels(monkeypatch):
 
     monkeypatch.setattr(objective, "photometric_loss", spy)
     torch.manual_seed(0)   # the same automask tie-break noise in both runs
-    plain = compute_losses(batch, out, aa, t, LossConfig(photometric_channels="RGB"))["terms"]
+    plain = compute_losses(batch, out, aa, t, LossConfig(photometric_channels="RGB", mask_out_of_view=False))["terms"]
     plain_calls, calls[:] = list(calls), []
     torch.manual_seed(0)
     masked = compute_losses(batch, out, aa, t, LossConfig(photometric_channels="RGB", mask_out_of_view=True))["terms"]
@@ -421,7 +421,7 @@ def test_photometric_term_clamps_disparity_to_the_depth_range():
     lo, hi = 4.75, 5.3                                      # the plane spans 4.47 … 5.67 m
     assert (depth < lo).float().mean() > 0.2 and (depth > hi).float().mean() > 0.2
     disp = 1.0 / depth
-    cfg = LossConfig(photometric_channels="RGB")
+    cfg = LossConfig(photometric_channels="RGB", mask_out_of_view=False)   # as by_hand: no mask
 
     def term(d):
         torch.manual_seed(0)                                 # the same automask tie-break noise

@@ -28,7 +28,7 @@ from safetensors.torch import load_file
 
 import physdepth.training.module as train_mod
 from physdepth.cli import main
-from physdepth.config import Config, apply_overrides, apply_preset
+from physdepth.config import Config, TrainConfig, apply_overrides, apply_preset
 from physdepth.errors import UserError
 from physdepth.training.module import PhysDepthModule, lr_factor
 from global_state import restored_global_state
@@ -171,7 +171,7 @@ def _small_net(cfg: Config) -> torch.nn.Module:
 
 
 def test_schedules_give_the_documented_lr_at_every_step():
-    lr, plr = 2e-4, 1e-2
+    lr, plr = TrainConfig().lr, TrainConfig().physics_lr
     constant = lrs(steps=6)
     assert constant == [[lr, plr]] * 6                                    # the default: today's
     def both(factors) -> list[float]:   # the network's and the physics group's LR, step by step
@@ -248,7 +248,7 @@ def test_resume_continues_the_schedule_the_ema_and_the_selection_exactly(runs):
     assert [e["step"] for e in killed] == [e["step"] for e in clean] == [0, 1, 2, 3]
     assert [e["lr"] for e in killed] == [e["lr"] for e in clean]
     cfg = config(*CONVERGE).train
-    assert [e["lr"][0] for e in clean] == pytest.approx([2e-4 * lr_factor(s, cfg) for s in range(4)], rel=1e-12)
+    assert [e["lr"][0] for e in clean] == pytest.approx([TrainConfig().lr * lr_factor(s, cfg) for s in range(4)], rel=1e-12)
     assert [lr_factor(s, cfg) for s in (0, 3)] == [1.0, 0.25]
     # the same trained weights and EMA after every step, to the bit
     for a, b in zip(clean, killed):
