@@ -50,6 +50,17 @@ def test_train_writes_weights_metrics_and_predictions(run_dir):
     assert "val/log_depth_std" in (run_dir / "logs" / "metrics.csv").read_text().splitlines()[0]
 
 
+def test_metrics_json_names_the_code_read_before_training(tmp_path, monkeypatch):
+    """A checkout that moves while a run trains (a worktree switched to another commit) must
+    not relabel the run: metrics.json names the code as it was when training began."""
+    from physdepth.training import reproducibility
+    states = iter([{"commit": "a" * 40, "dirty": False}])
+    monkeypatch.setattr(reproducibility, "git_state", lambda path=None: next(states, {"commit": "b" * 40, "dirty": True}))
+    out = tmp_path / "r"
+    assert main(["train", "--max-steps", "1", "--out", str(out), *SMALL]) == 0
+    assert json.loads((out / "metrics.json").read_text())["run"]["git"] == {"commit": "a" * 40, "dirty": False}
+
+
 def test_flat_map_message_names_the_collapse():
     from physdepth.training.module import flat_map_message
     assert flat_map_message(0.4, 12.0, 0.1, 80.0) is None            # a structured map

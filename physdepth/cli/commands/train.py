@@ -18,6 +18,7 @@ from physdepth.files.depthmaps import colorize_depth, save_png
 from physdepth.models.encoders import fetch_hub_weights
 from physdepth.models.zoo import with_start
 from physdepth.runtime import load as runtime_load
+from physdepth.training import reproducibility
 from physdepth.training.reproducibility import run_record
 
 log = logging.getLogger(__name__)
@@ -106,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"physdepth train: preset {cfg.model.preset}, data {cfg.data.spec}, "
           f"{cfg.data.width}x{cfg.data.height}, batch {cfg.data.batch_size}, {cfg.train.max_steps} steps"
           f"{', from ' + _start_name(start) if start else ''} → {run_dir}")
+    # The code the run trains with, read before it trains: a checkout moved during a long run
+    # (a worktree switched to another commit) must not relabel it.
+    code = reproducibility.git_state()
     fit_start = time.monotonic()
     try:
         weights = fit(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
@@ -119,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_eval:
         import torch
         record = {"threads": torch.get_num_threads(), "train_s": train_s, "started": started,
-                  "resumed": bool(args.resume), "global_step": _global_step(weights)}
+                  "resumed": bool(args.resume), "global_step": _global_step(weights), "git": code}
         evaluate_run(run_dir, cfg, record)
     return 0
 
@@ -159,7 +163,8 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
     """Evaluate the finished run on the test split, print the table, write metrics.json and a
     few colour-mapped predictions under run_dir/predictions.
 
-    ``record`` ({"threads", "train_s", "started" (time.monotonic()), "resumed", "global_step"})
+    ``record`` ({"threads", "train_s", "started" (time.monotonic()), "resumed", "global_step",
+    optionally "git": the code's state when training began})
     describes the training just done: metrics.json then holds under "run" what the numbers
     depend on (seed, threads, workers, deterministic flag, versions, machine, resolved config)
     and the wall time (physdepth.training.reproducibility.run_record).
@@ -186,7 +191,8 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
     if record is not None:
         summary["run"] = run_record(cfg.to_dict(), threads=record["threads"], train_s=record["train_s"],
                                     total_s=time.monotonic() - record["started"],
-                                    resumed=record["resumed"], global_step=record["global_step"])
+                                    resumed=record["resumed"], global_step=record["global_step"],
+                                    **({"git": record["git"]} if "git" in record else {}))
     write_json_atomic(run_dir / "metrics.json", summary)
     pred_dir = run_dir / "predictions"
     for i in range(min(cfg.train.predictions_to_write, len(dataset))):
