@@ -53,9 +53,18 @@ def test_train_writes_weights_metrics_and_predictions(run_dir):
 def test_metrics_json_names_the_code_read_before_training(tmp_path, monkeypatch):
     """A checkout that moves while a run trains (a worktree switched to another commit) must
     not relabel the run: metrics.json names the code as it was when training began."""
+    import physdepth.training.module as module
     from physdepth.training import reproducibility
-    states = iter([{"commit": "a" * 40, "dirty": False}])
-    monkeypatch.setattr(reproducibility, "git_state", lambda path=None: next(states, {"commit": "b" * 40, "dirty": True}))
+    checkout = {"commit": "a" * 40, "dirty": False}
+    real_fit = module.fit
+
+    def fit_then_switch(*args, **kwargs):           # the worktree moves on while the run trains
+        weights = real_fit(*args, **kwargs)
+        checkout.update(commit="b" * 40, dirty=True)
+        return weights
+
+    monkeypatch.setattr(reproducibility, "git_state", lambda path=None: dict(checkout))
+    monkeypatch.setattr(module, "fit", fit_then_switch)
     out = tmp_path / "r"
     assert main(["train", "--max-steps", "1", "--out", str(out), *SMALL]) == 0
     assert json.loads((out / "metrics.json").read_text())["run"]["git"] == {"commit": "a" * 40, "dirty": False}
