@@ -1,6 +1,6 @@
-"""Variants of the main job (`physdepth train` at its default budget) at one seed, to find a
-recipe that fixes its range compression (issue 26, item 5): each variant is the default command
-plus config overrides, scored on the val split (what picks) and on the test split (what is
+"""Variants of the main job (`physdepth train` at its budget) at one seed, to find a recipe that
+fixes its range compression (issue 26, item 5): each variant is the job as it was before the
+sweep (BASE: 600 steps, LR 2e-4, unmasked) plus config overrides, scored on the val split (what picks) and on the test split (what is
 reported).
 
     python bench/main_job_sweep.py                         # every variant -> runs/main-sweep/NAME
@@ -11,7 +11,7 @@ Two runs at a time, one torch thread each (a seed's pairs share their rendered s
 the render cache, and the thread count is part of the result: compare only runs of one count).
 Every variant at one seed sees the same data, the same batches and the same initial draws of
 the modules it shares with the default (common random numbers), so a single seed compares
-them; the main job's seed sd is 0.007 (bench/results/main_job_seeds.json).
+them; the 600-step main job's seed sd is 0.007 (bench/results/main_job_seeds_600.json).
 
 Resumable: a variant whose folder holds metrics.json is read, not trained again. Writes
 bench/results/main_job_sweep.json: per variant its overrides, val and test abs_rel, the
@@ -35,7 +35,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_results  # noqa: E402  (also puts the checkout on sys.path)
 from main_job_seeds import QUICK  # noqa: E402
 
-# name -> the overrides on top of the default main job. Each aims at the near road, which the
+# The job every variant starts from: the main job's defaults when the sweep ran (600 steps, LR
+# 2e-4, out-of-view samples unmasked). Pinned, so that a rerun trains what the record holds after
+# the defaults moved to the sweep's winner.
+BASE = ["train.max_steps=600", "train.lr=2e-4", "loss.mask_out_of_view=false"]
+# name -> the overrides on top of BASE. Each aims at the near road, which the
 # default predicts 1.5-1.8x too far (bench/results/main_job_probe_canyon.json).
 VARIANTS: dict[str, list[str]] = {
     "default": [],
@@ -61,7 +65,7 @@ VARIANTS: dict[str, list[str]] = {
 
 def command(name: str, seed: int, out: Path, quick: bool) -> list[str]:
     return [sys.executable, "-m", "physdepth", "train", "--out", str(out), "--seed", str(seed),
-            "--threads", "1", "--no-progress", *(QUICK if quick else []), *VARIANTS[name]]
+            "--threads", "1", "--no-progress", *(QUICK if quick else BASE), *VARIANTS[name]]
 
 
 def train(name: str, seed: int, runs: Path, quick: bool) -> Path:
@@ -133,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     path = ROOT / "bench" / "results" / "main_job_sweep.json"
     if path.is_file():  # variants run in earlier calls stay in the record
         old = json.loads(path.read_text()).get("variants", {})
-    payload = {"command": "python bench/main_job_sweep.py --variants ...", "seed": args.seed,
+    payload = {"command": "python bench/main_job_sweep.py --variants ...", "base": BASE, "seed": args.seed,
                "runs": str(runs), "variants": {**old, **rows}}
     out = write_results("main_job_sweep", payload, {runs.resolve(): runs.resolve().name})
     print(f"\nraw: {out.relative_to(ROOT)}")

@@ -272,7 +272,9 @@ def main_job_alone() -> str:
     d = load("main_job_timing.json")
     (seed, r), = d["per_seed"].items()
     rec = r["record"]
-    return (f"Alone on the machine at torch's default thread count ({rec['threads']}), as a fresh "
+    lr = f"{r['config']['train']['lr']:.0e}".replace("e-0", "e-")
+    return (f"At the previous recipe ({rec['max_steps']} steps at LR {lr}), alone on "
+            f"the machine at torch's default thread count ({rec['threads']}), as a fresh "
             f"machine runs it, seed {seed} trains in {rec['wall_s']['train'] / 60:.1f} min "
             f"({rec['wall_s']['total'] / 60:.1f} min in all) and scores {r['mean']['abs_rel']:.3f} "
             f"(ratio {r['ratio']['median']:.3f}; the thread count changes the float sums, hence the "
@@ -291,6 +293,7 @@ def main_job_sweep() -> list[str]:
                      f"{r['test_abs_rel']:.3f}", f"{r['test_ratio_median']:.3f}",
                      f"{r['probe']['translation_over_distance']:.2f}", bands, r["code"]["commit"][:7]])
     return ([f"Seed {d['seed']}, one torch thread each, two at a time, sorted by val abs_rel (what picks). "
+             f"Every variant is {' '.join(f'`{o}`' for o in d['base'])} plus its overrides. "
              f"GT / pred per band of true depth and ‖t̂‖ / distance: bench/scale_probe.py on 12 night val "
              f"clips. {record('main_job_sweep.json')}", ""]
             + table(["variant", "overrides", "val abs_rel", "test abs_rel", "ratio", "‖t̂‖ / distance",
@@ -317,7 +320,7 @@ def noise_floor() -> list[str]:
 
 
 def main_job_mix() -> list[str]:
-    mix, canyon = load("main_job_seeds_mix.json"), load("main_job_seeds.json")
+    mix, canyon = load("main_job_seeds_mix.json"), load("main_job_seeds_600.json")
     so = mix["score_on"]
     rows = []
     for name, d, own, on_canyon in (
@@ -329,7 +332,7 @@ def main_job_mix() -> list[str]:
                      f"{on_canyon['abs_rel']['mean']:.3f} ± {on_canyon['abs_rel']['std']:.3f}",
                      f"{on_canyon['ratio_median']['mean']:.3f}", ", ".join(codes)])
     return ([f"Seeds {', '.join(map(str, mix['seeds']))}, one torch thread each, two at a time; the canyon "
-             f"test split is the one each seed's canyon run is scored on. {record('main_job_seeds_mix.json', 'main_job_seeds.json')}", ""]
+             f"test split is the one each seed's canyon run is scored on. {record('main_job_seeds_mix.json', 'main_job_seeds_600.json')}", ""]
             + table(["trained on", "seeds", "test abs_rel, own data", "test abs_rel, canyon night",
                      "ratio, canyon night", "code"], rows))
 
@@ -355,7 +358,7 @@ def scale_probe() -> list[str]:
 def probed_main_jobs() -> str:
     """The main-job models the probe read were trained again; say whether they are the recorded ones."""
     parts = []
-    for name, again, recorded in (("canyon", "main_job_probe_canyon.json", "main_job_seeds.json"),
+    for name, again, recorded in (("canyon", "main_job_probe_canyon.json", "main_job_seeds_600.json"),
                                   ("mix", "main_job_probe_mix.json", "main_job_seeds_mix.json")):
         a, b = load(again)["per_seed"]["0"], load(recorded)["per_seed"]["0"]
         same = a["mean"] == b["mean"] and a["ratio"] == b["ratio"]
