@@ -103,15 +103,28 @@ def portable(obj: Any, folders: dict[Path, str]) -> Any:
     return obj
 
 
+def _worktrees() -> list[Path]:
+    """This repository's git worktrees (runs trained in one record its paths), [] without git."""
+    import subprocess
+    try:
+        out = subprocess.run(["git", "worktree", "list", "--porcelain"], cwd=RESULTS.parents[1],
+                             capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return []
+    return [Path(line.split(" ", 1)[1]) for line in out.splitlines() if line.startswith("worktree ")]
+
+
 def write_results(name: str, payload: dict[str, Any], folders: dict[Path, str] | None = None) -> Path:
     """bench/results/<name>.json (atomic), with the machine description added; paths inside this
-    checkout are written repository-relative, those inside ``folders`` (e.g. a runs folder
+    checkout (or another worktree of its repository, where the runs may have trained) are written
+    repository-relative, those inside ``folders`` (e.g. a runs folder
     outside it) as their label joined with the rest."""
     from physdepth.files.atomic import write_json_atomic
     RESULTS.mkdir(parents=True, exist_ok=True)
     payload = {"bench": name, "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"),
                **payload}
-    payload = portable(payload, {RESULTS.parents[1]: "", **(folders or {})})
+    checkouts = {tree: "" for tree in _worktrees()} | {RESULTS.parents[1]: ""}
+    payload = portable(payload, {**checkouts, **(folders or {})})
     return write_json_atomic(RESULTS / f"{name}.json", payload)
 
 
