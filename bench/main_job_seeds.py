@@ -30,6 +30,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,18 +80,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def train_command(seed: int, run_dir: Path, threads: int, quick: bool, resume: bool,
-                  data: str | None = None) -> list[str]:
-    """The `physdepth train` command line of one seed (the default budget unless quick)."""
+                  data: str | None = None, overrides: Sequence[str] = ()) -> list[str]:
+    """The `physdepth train` command line of one seed (the default budget unless quick), with
+    config ``overrides`` last."""
     cmd = [sys.executable, "-m", "physdepth", "train", "--seed", str(seed), "--out", str(run_dir),
            "--no-progress", *(["--data", data] if data else [])]
     if threads:
         cmd += ["--threads", str(threads)]
     if resume:
         cmd.append("--resume")
-    return cmd + (QUICK if quick else [])
+    return cmd + (QUICK if quick else []) + list(overrides)
 
 
-def run_seed(seed: int, run_dir: Path, threads: int, quick: bool, data: str | None = None) -> dict[str, Any]:
+def run_seed(seed: int, run_dir: Path, threads: int, quick: bool, data: str | None = None,
+             overrides: Sequence[str] = ()) -> dict[str, Any]:
     """Train and evaluate one seed unless its metrics.json exists; returns that metrics.json."""
     metrics = run_dir / "metrics.json"
     if metrics.is_file():
@@ -98,7 +101,7 @@ def run_seed(seed: int, run_dir: Path, threads: int, quick: bool, data: str | No
         return json.loads(metrics.read_text())
     ckpts = run_dir / "checkpoints"
     resume = (ckpts / "last.ckpt").is_file()
-    cmd = train_command(seed, run_dir, threads, quick, resume, data)
+    cmd = train_command(seed, run_dir, threads, quick, resume, data, overrides)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     if not threads:  # a fresh machine's shell sets neither: torch then takes one thread per core
         env.pop("OMP_NUM_THREADS", None)

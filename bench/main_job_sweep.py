@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
@@ -33,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import write_results  # noqa: E402  (also puts the checkout on sys.path)
-from main_job_seeds import QUICK  # noqa: E402
+from main_job_seeds import run_seed  # noqa: E402
 
 # The job every variant starts from: the main job's defaults when the sweep ran (600 steps, LR
 # 2e-4, out-of-view samples unmasked). Pinned, so that a rerun trains what the record holds after
@@ -63,28 +62,12 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
-def command(name: str, seed: int, out: Path, quick: bool) -> list[str]:
-    return [sys.executable, "-m", "physdepth", "train", "--out", str(out), "--seed", str(seed),
-            "--threads", "1", "--no-progress", *(QUICK if quick else BASE), *VARIANTS[name]]
-
-
 def train(name: str, seed: int, runs: Path, quick: bool) -> Path:
-    """Train one variant unless its metrics.json exists (resuming an interrupted run)."""
-    out = runs / name
-    if (out / "metrics.json").is_file():
-        print(f"{name}: {out / 'metrics.json'} exists, read", flush=True)
-        return out
-    cmd = command(name, seed, out, quick)
-    if (out / "checkpoints" / "last.ckpt").is_file():
-        cmd.append("--resume")
-    out.mkdir(parents=True, exist_ok=True)
-    print(f"{name}: {' '.join(cmd[3:])}", flush=True)
-    with open(out / "train.log", "a") as log:
-        rc = subprocess.run(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode
-    if rc != 0 or not (out / "metrics.json").is_file():
-        raise SystemExit(f"{name}: physdepth train failed (rc {rc}), see {out / 'train.log'}")
-    print(f"{name}: done", flush=True)
-    return out
+    """Train one variant unless its metrics.json exists (main_job_seeds.run_seed: an interrupted
+    run is resumed); its folder."""
+    base = [o for o in BASE if not (quick and o.startswith("train.max_steps="))]   # quick: its own steps
+    run_seed(seed, runs / name, 1, quick, overrides=[*base, *VARIANTS[name]])
+    return runs / name
 
 
 def probe_run(run: Path, clips: int) -> dict[str, Any]:

@@ -99,16 +99,13 @@ def _cpu_count() -> int | None:
         return os.cpu_count()
 
 
-_NOW = object()
-
-
 def run_record(config: dict[str, Any], *, threads: int, train_s: float, total_s: float | None = None,
                resumed: bool = False, global_step: int | None = None,
-               git: dict[str, Any] | None | object = _NOW) -> dict[str, Any]:
+               git: dict[str, Any] | None) -> dict[str, Any]:
     """Everything a training run's numbers are determined by, plus its wall time.
 
-    ``git``: the code's state (:func:`git_state`) as read when the training began; the default
-    reads it now, which names the wrong code when the checkout moved during the run.
+    ``git``: the code's state (:func:`git_state`) as read when the training began; read at the
+    end it would name the wrong code when the checkout moved during the run.
 
     ``config`` is the resolved config tree (Config.to_dict()); ``threads`` the torch intra-op
     thread count the run trained with. Seed, workers and the deterministic setting are taken
@@ -129,7 +126,7 @@ def run_record(config: dict[str, Any], *, threads: int, train_s: float, total_s:
         "wall_s": {"train": round(float(train_s), 2),
                    "total": None if total_s is None else round(float(total_s), 2)},
         "versions": versions(),
-        "git": git_state() if git is _NOW else git,
+        "git": git,
         "platform": platform_record(),
         "argv": list(sys.argv),
         "config": config,

@@ -164,7 +164,7 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
     few colour-mapped predictions under run_dir/predictions.
 
     ``record`` ({"threads", "train_s", "started" (time.monotonic()), "resumed", "global_step",
-    optionally "git": the code's state when training began})
+    "git": the code's state when training began})
     describes the training just done: metrics.json then holds under "run" what the numbers
     depend on (seed, threads, workers, deterministic flag, versions, machine, resolved config)
     and the wall time (physdepth.training.reproducibility.run_record).
@@ -192,7 +192,7 @@ def evaluate_run(run_dir: Path, cfg: Config, record: dict[str, Any] | None = Non
         summary["run"] = run_record(cfg.to_dict(), threads=record["threads"], train_s=record["train_s"],
                                     total_s=time.monotonic() - record["started"],
                                     resumed=record["resumed"], global_step=record["global_step"],
-                                    **({"git": record["git"]} if "git" in record else {}))
+                                    git=record["git"])
     write_json_atomic(run_dir / "metrics.json", summary)
     pred_dir = run_dir / "predictions"
     for i in range(min(cfg.train.predictions_to_write, len(dataset))):
