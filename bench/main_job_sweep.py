@@ -34,6 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_results  # noqa: E402  (also puts the checkout on sys.path)
 from main_job_seeds import run_seed  # noqa: E402
 
+from physdepth.training.reproducibility import git_state  # noqa: E402
+
 # The job every variant starts from: the main job's defaults when the sweep ran (600 steps, LR
 # 2e-4, out-of-view samples unmasked). Pinned, so that a rerun trains what the record holds after
 # the defaults moved to the sweep's winner.
@@ -87,7 +89,7 @@ def record(name: str, run: Path, clips: int) -> dict[str, Any]:
             "selected": m.get("selected"), "test_abs_rel": m["mean"]["abs_rel"],
             "test_a1": m["mean"]["a1"], "test_ratio_median": m["ratio_stats"]["median"],
             "probe": probe_run(run, clips), "train_s": (rec.get("wall_s") or {}).get("train"),
-            "threads": rec.get("threads"), "code": rec.get("git"), "run": run.name}
+            "threads": rec.get("threads"), "code": rec.get("git"), "probe_code": git_state(), "run": run.name}
 
 
 def main(argv: list[str] | None = None) -> int:
