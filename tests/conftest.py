@@ -12,11 +12,13 @@
 - Under CI=true a skipped test fails the run (nothing may vanish from a green CI).
 - torch's intra-op thread count is restored after every module, so no module's thread count
   depends on which modules ran before it.
+- A test file's temporary folders are removed when it ends, unless one of its tests failed.
 """
 from __future__ import annotations
 
 import faulthandler
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -152,6 +154,23 @@ def _restore_torch_threads():
     yield
     if torch.get_num_threads() != before:
         torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _module_tmp_dirs_removed(request, tmp_path_factory):
+    """The temporary folders a test file made (trained runs with their checkpoints: about 4 GB
+    over the suite, kept to the end they would fill a small disk) are removed when the file is
+    done, unless one of its tests failed: then they are left to look at. Autouse and
+    module-scoped, it is set up before the file's other module fixtures and torn down after."""
+    base = tmp_path_factory.getbasetemp()
+    before = set(base.iterdir())
+    failures = request.session.testsfailed
+    yield
+    if request.session.testsfailed != failures:
+        return
+    for path in set(base.iterdir()) - before:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
