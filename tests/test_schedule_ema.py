@@ -297,6 +297,33 @@ def test_select_ema_saves_and_validates_the_average(runs):
     assert float(row["val/abs_rel_raw"]) != pytest.approx(float(row["val/abs_rel"]), rel=1e-5)
 
 
+def test_a_checkpoint_loads_the_weights_its_run_selects(runs):
+    """Evaluating, exporting or predicting from checkpoints/last.ckpt runs what the run's
+    model.safetensors holds (the EMA for select=ema, the best validated for select=best), not
+    the raw trained weights saved beside them for resuming."""
+    from physdepth.models.checkpoint import load_model
+
+    def loaded(path: Path) -> dict[str, torch.Tensor]:
+        return state(load_model(path)[0])
+
+    for name in ("E", "R"):   # select=ema (2 steps); select=best (step 2 of 4)
+        run = runs[name]
+        ckpt = run / "checkpoints" / "last.ckpt"
+        raw = {k.removeprefix("model."): v for k, v in
+               torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"].items()
+               if k.startswith("model.")}
+        from_ckpt = loaded(ckpt)
+        assert equal(from_ckpt, loaded(run / "model.safetensors")), name
+        assert not equal(from_ckpt, raw), name
+    # select=last: the trained weights
+    ckpt = torch.load(runs["E"] / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    from physdepth.constants import CONFIG_KEY
+    from physdepth.models.checkpoint import _selected_state
+    ckpt["hyper_parameters"][CONFIG_KEY]["train"]["select"] = "last"
+    assert equal(_selected_state(ckpt), {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()
+                                         if k.startswith("model.")})
+
+
 # --------------------------------------------------------------------------- refusals
 @pytest.mark.parametrize("override, message", [
     ("train.schedule=foo", "train.schedule='foo': must be one of constant, step, cosine"),

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from physdepth.config import Config, ConfigError, config_from_dict, excerpt
-from physdepth.constants import CONFIG_KEY
+from physdepth.constants import CONFIG_KEY, SELECTION_KEY
 from physdepth.errors import DataError, UserError
 from physdepth.files.safe_pickle import check_zip_member
 from physdepth.files.safetensors import MAX_WEIGHTS_BYTES, read_safetensors_header, write_safetensors
@@ -138,14 +138,37 @@ def _load_lightning(path: Path) -> dict:
     return ckpt
 
 
+def _prefixed(state: dict, prefix: str) -> dict[str, torch.Tensor]:
+    return {k.removeprefix(prefix): v for k, v in state.items() if isinstance(k, str) and k.startswith(prefix)}
+
+
 def _model_state(ckpt: dict) -> dict[str, torch.Tensor]:
-    return {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()
-            if isinstance(k, str) and k.startswith("model.")}
+    """The trained weights (what a resume continues)."""
+    return _prefixed(ckpt["state_dict"], "model.")
+
+
+def _selected_state(ckpt: dict) -> dict[str, torch.Tensor]:
+    """The weights the run's train.select puts in model.safetensors, as of this checkpoint: the
+    EMA's (select=ema), the best validated so far (select=best, once a validation scored one),
+    else the trained weights. Evaluating or exporting a `.ckpt` then runs the model the run's
+    own model.safetensors holds, not the raw weights beside its average."""
+    cfg = ckpt["hyper_parameters"][CONFIG_KEY]
+    train = cfg.get("train") if isinstance(cfg, dict) else None
+    select = train.get("select", "last") if isinstance(train, dict) else "last"
+    if select == "ema":
+        ema = _prefixed(ckpt["state_dict"], "ema.module.")
+        if ema:
+            return ema
+    if select == "best":
+        best = (ckpt.get(SELECTION_KEY) or {}).get("best")
+        if isinstance(best, dict) and isinstance(best.get("state"), dict):
+            return best["state"]
+    return _model_state(ckpt)
 
 
 def _read_lightning(path: Path) -> tuple[dict, dict[str, torch.Tensor]]:
     ckpt = _load_lightning(path)
-    return ckpt["hyper_parameters"][CONFIG_KEY], _model_state(ckpt)
+    return ckpt["hyper_parameters"][CONFIG_KEY], _selected_state(ckpt)
 
 
 def _config(cfg_dict: Any, path: Path) -> Config:

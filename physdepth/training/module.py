@@ -16,7 +16,7 @@ import lightning as L
 import torch
 
 from physdepth.config import Config, ConfigError, TrainConfig, config_from_dict
-from physdepth.constants import CONFIG_KEY, FUSED_ADAM_DEVICES
+from physdepth.constants import CONFIG_KEY, FUSED_ADAM_DEVICES, SELECTION_KEY
 from physdepth.data import registry
 from physdepth.data.readers.triplets import collate_samples
 from physdepth.data.registry import default_protocol
@@ -36,7 +36,6 @@ from physdepth.training.reproducibility import apply_threads
 
 log = logging.getLogger(__name__)
 RNG_KEY = "physdepth_rng_state"
-SELECTION_KEY = "physdepth_selection"   # the checkpoint's record for train.select (best weights)
 # train.schedule=step: the LR drops to lr x lr_final_ratio from this fraction of max_steps on
 STEP_MILESTONE = 2 / 3
 
