@@ -11,15 +11,18 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 from torch import nn
 
-from physdepth.training.reproducibility import cpu_model
-from physdepth.evaluation import Protocol, evaluate
-from physdepth.files.atomic import write_json_atomic
-from physdepth.evaluation.study import attenuation_study
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's physdepth, not an installed copy
+from physdepth.training.reproducibility import cpu_model  # noqa: E402
+from physdepth.evaluation import Protocol, evaluate  # noqa: E402
+from physdepth.files.atomic import write_json_atomic  # noqa: E402
+from physdepth.evaluation.study import attenuation_study  # noqa: E402
 
 
 class SmallConvNet(nn.Module):

@@ -10,13 +10,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
 import torch
 
-from physdepth.training.reproducibility import cpu_model
-from physdepth.data.synth.dataset import CONDITION_NAMES, SyntheticDataset
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's physdepth, not an installed copy
+from physdepth.training.reproducibility import cpu_model  # noqa: E402
+from physdepth.data.synth.dataset import CONDITION_NAMES, SyntheticDataset  # noqa: E402
 
 
 def bench(condition: str, height: int, width: int, samples: int) -> dict:

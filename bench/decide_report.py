@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
-from physdepth.experiments.ablation import TRANSFER_CONDITIONS, Budget, constant_reference, dcp_reference, prepare_data
-from physdepth.files.atomic import write_json_atomic
-from physdepth.experiments.physics_report import format_physics_report, load_records, plot_curves
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's physdepth, not an installed copy
+from physdepth.experiments.ablation import TRANSFER_CONDITIONS, Budget, constant_reference, dcp_reference, prepare_data  # noqa: E402
+from physdepth.files.atomic import write_json_atomic  # noqa: E402
+from physdepth.experiments.physics_report import format_physics_report, load_records, plot_curves  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent
 # The generated tables sit in BENCHMARKS.md between these two lines (the first is the report's own).

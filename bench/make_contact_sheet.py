@@ -9,6 +9,7 @@ that shows what the type is about); every image is the sensor's 8-bit output wit
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import matplotlib
@@ -17,6 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's physdepth, not an installed copy
 from physdepth.data.synth.dataset import SCENE_TYPES, render_sequence  # noqa: E402
 
 ROWS = ("day", "night", "fog", "rain", "night-fog", "night-rain")

@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
-from physdepth.files.atomic import write_json_atomic
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's physdepth, not an installed copy
+from physdepth.files.atomic import write_json_atomic  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent / "results"
 

@@ -18,14 +18,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from physdepth.experiments.ablation import TRANSFER_CONDITIONS, Budget, prepare_data
-from physdepth.data.readers.folder import FolderDataset
-from physdepth.physics.dark_channel import estimate_airlight
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's physdepth, not an installed copy
+from physdepth.experiments.ablation import TRANSFER_CONDITIONS, Budget, prepare_data  # noqa: E402
+from physdepth.data.readers.folder import FolderDataset  # noqa: E402
+from physdepth.physics.dark_channel import estimate_airlight  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent
 

@@ -8,15 +8,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import torch
 
-from physdepth.experiments.ablation import TRANSFER_CONDITIONS, Budget, _score, prepare_data
-from physdepth.models.build import build_model
-from physdepth.config import Config, apply_overrides
-from physdepth.runtime.pytorch import Predictor
-from physdepth.training.pretrain import pretrained_overrides
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's physdepth, not an installed copy
+from physdepth.experiments.ablation import TRANSFER_CONDITIONS, Budget, _score, prepare_data  # noqa: E402
+from physdepth.models.build import build_model  # noqa: E402
+from physdepth.config import Config, apply_overrides  # noqa: E402
+from physdepth.runtime.pytorch import Predictor  # noqa: E402
+from physdepth.training.pretrain import pretrained_overrides  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent
 
