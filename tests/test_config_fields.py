@@ -1300,24 +1300,51 @@ def test_select_picks_the_weights_model_safetensors_holds():
     assert not all(torch.equal(state[k], v) for k, v in ema.model.state_dict().items())
 
 
-# ============================================================================ known silent no-ops
-# Settings that are silently ignored in one mode (reported, not fixed here). Strict xfails: the
-# day the code honours them, these pass, fail as XPASS, and the marker should go.
-@pytest.mark.xfail(strict=True, reason="BUG: with model.host set, build_plugged never reads "
-                   "model.input_channels: the host sees all of R, G and B whatever it says")
-def test_input_channels_reach_a_plugged_host(image):
-    host = build(host="resnet18", input_channels="R")
+# ============================================================================ a plugged host
+# Settings once silently ignored with model.host set: the host honours the first, and refuses the
+# second in one line.
+@pytest.mark.parametrize("use_ppm", [False, True], ids=["host alone", "host + plug-in"])
+def test_input_channels_reach_a_plugged_host(image, use_ppm):
     other = image.clone()
     other[:, 1:] = torch.rand(other[:, 1:].shape, generator=torch.Generator().manual_seed(0))
-    assert torch.equal(forward(host, other).depth, forward(host, image).depth)
+    rgb = build(host="resnet18", use_ppm=use_ppm)
+    red = build(host="resnet18", input_channels="R", use_ppm=use_ppm)
+    # only the input differs: the same weights under the same state-dict keys
+    assert red.state_dict().keys() == rgb.state_dict().keys()
+    assert all(torch.equal(a, b) for a, b in zip(red.state_dict().values(), rgb.state_dict().values()))
+    assert not torch.allclose(forward(rgb, other).depth, forward(rgb, image).depth)
+    assert torch.equal(forward(red, other).depth, forward(red, image).depth)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: with model.host set, build_plugged never reads "
-                   "model.decoder_weights: a missing (or any) file is silently not loaded")
-def test_decoder_weights_reach_a_plugged_host(tmp_path):
+def test_decoder_weights_are_refused_with_a_plugged_host(tmp_path):
     from physdepth.errors import UserError
-    with pytest.raises(UserError, match="decoder weight file not found"):
-        build(host="resnet18", decoder_weights=str(tmp_path / "missing.safetensors"))
+    path = save_part_weights(depth_head_state(build(seed=1)), tmp_path / "decoder.safetensors")
+    for value in (path, tmp_path / "missing.safetensors"):
+        with pytest.raises(UserError, match=r"model.decoder_weights=.*keeps its own decoder"):
+            build(host="resnet18", decoder_weights=str(value))
+
+
+def test_a_start_gives_a_plugged_host_its_encoder_and_ppm_not_the_depth_head(tmp_path):
+    from physdepth.experiments.ablation import Budget, Row, start_overrides
+    from physdepth.models.zoo import with_start
+    files = {"encoder_weights": "encoder.safetensors", "decoder_weights": "decoder.safetensors",
+             "ppm_weights": "ppm.safetensors"}
+    for name in files.values():
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / "pretrain.json").write_text(json.dumps({"files": files}))
+    cfg = small_config()
+    cfg.train.start = str(tmp_path)
+    native, _ = with_start(cfg)
+    assert native.model.decoder_weights == str((tmp_path / "decoder.safetensors").resolve())
+    cfg.model.host = "resnet18"
+    hosted, record = with_start(cfg)
+    assert hosted.model.decoder_weights is None and set(record["sha256"]) == {"encoder_weights", "ppm_weights"}
+    assert hosted.model.encoder_weights == native.model.encoder_weights
+    budget = Budget(pretrained=str(tmp_path))
+    plain = start_overrides(Row("main", "base", ()), budget)
+    plugged = start_overrides(Row("plugin", "host", ("model.host=resnet18",)), budget)
+    assert any(o.startswith("model.decoder_weights=") for o in plain)
+    assert plugged == [o for o in plain if not o.startswith("model.decoder_weights=")] and len(plugged) == 2
 
 
 # ============================================================================ completeness

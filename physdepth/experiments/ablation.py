@@ -296,10 +296,14 @@ def _record_path(budget: Budget, run_dir: Path) -> Path | None:
 
 
 def start_overrides(row: Row, budget: Budget) -> list[str]:
-    """The weight files a row starts from: the pretrained folder's, unless the row is scratch."""
+    """The weight files a row starts from: the pretrained folder's, unless the row is scratch
+    (a plug-in row's host takes its encoder and PPM, not the depth head)."""
     if row.scratch or not budget.pretrained:
         return []
-    return pretrained_overrides(budget.pretrained)
+    overrides = pretrained_overrides(budget.pretrained)
+    if any(o.startswith("model.host=") for o in row.overrides):   # a plugged host keeps its own decoder
+        overrides = [o for o in overrides if not o.startswith("model.decoder_weights=")]
+    return overrides
 
 
 def train_command(row: Row, seed: int, data_root: Path, run_dir: Path, budget: Budget) -> list[str]:

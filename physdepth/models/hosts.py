@@ -23,6 +23,7 @@ from physdepth.errors import UserError
 from physdepth.models.decoder import depth_range_constants, logits_to_depth
 from physdepth.models.encoders import create_timm, crop_to, pad_to_multiple
 from physdepth.models.output import DepthOutput
+from physdepth.models.ppm import channel_indices
 
 RESNET_STRIDES = (2, 4, 8, 16, 32)
 RESNET18_CHANNELS = (64, 64, 128, 256, 512)
@@ -178,6 +179,8 @@ class Monodepth2ResNet18(nn.Module):
             its cache), or None for random weights.
         extra_channels: {stride: channels} of extra skip features the decoder accepts from the
             start (the same as calling :meth:`enable_extra_skips` later).
+        input_channels: the channels the encoder sees ("RGB", or "R", "G", "RG", ...: the others
+            zeroed before normalisation, as the native model's ``model.input_channels``).
 
     ``forward(image)`` pads H, W to a multiple of 32 (replicate) and crops the outputs back;
     ``encode`` / ``decode`` expect already padded images (the plug-in pads).
@@ -187,9 +190,13 @@ class Monodepth2ResNet18(nn.Module):
 
     def __init__(self, min_depth: float = 0.1, max_depth: float = MAX_DEPTH, num_scales: int = 4,
                  pretrained_weights: str | None = None,
-                 extra_channels: dict[int, int] | None = None) -> None:
+                 extra_channels: dict[int, int] | None = None, input_channels: str = "RGB") -> None:
         super().__init__()
         self.min_depth, self.max_depth = min_depth, max_depth
+        self.input_channels = input_channels
+        keep = torch.zeros(1, 3, 1, 1)
+        keep[:, channel_indices(input_channels, "input_channels")] = 1.0
+        self.register_buffer("input_mask", keep, persistent=False)
         self.encoder = create_timm("resnet18", pretrained_weights, features_only=True)
         info = self.encoder.feature_info
         if tuple(info.reduction()) != RESNET_STRIDES or tuple(info.channels()) != RESNET18_CHANNELS:
@@ -215,6 +222,8 @@ class Monodepth2ResNet18(nn.Module):
         if image.shape[-2] % 32 or image.shape[-1] % 32:
             raise UserError(f"Monodepth2ResNet18.encode: H, W must be multiples of 32, got "
                             f"{tuple(image.shape[-2:])} (forward() pads for you)")
+        if self.input_channels != "RGB":
+            image = image * self.input_mask
         return list(self.encoder((image - self.mean) / self.std))
 
     def decode(self, features: list[torch.Tensor], extra: dict[int, torch.Tensor] | None = None
@@ -238,9 +247,9 @@ HOSTS = {"resnet18": Monodepth2ResNet18}
 
 
 def build_host(name: str, min_depth: float = 0.1, max_depth: float = MAX_DEPTH, num_scales: int = 4,
-               weights: str | None = None) -> nn.Module:
+               weights: str | None = None, input_channels: str = "RGB") -> nn.Module:
     """A shipped host model by name (``resnet18``); unknown names -> UserError."""
     if name not in HOSTS:
         raise UserError(f"model.host={name!r}: unknown host (known: {', '.join(HOSTS)})")
     return HOSTS[name](min_depth=min_depth, max_depth=max_depth, num_scales=num_scales,
-                       pretrained_weights=weights)
+                       pretrained_weights=weights, input_channels=input_channels)

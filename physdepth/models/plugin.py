@@ -356,7 +356,8 @@ def build_plugged(cfg: Any, seed: int | None = None) -> nn.Module:
     """The model of a run config whose ``model.host`` is set (``physdepth.config.Config``).
 
     ``model.host`` picks the host (``resnet18``: :class:`Monodepth2ResNet18`, encoder weights
-    from the local file ``model.encoder_weights``); ``model.use_ppm=false`` gives the host alone
+    from the local file ``model.encoder_weights``, fed ``model.input_channels``; it keeps its
+    own decoder, so ``model.decoder_weights`` is refused); ``model.use_ppm=false`` gives the host alone
     (:class:`HostModel`), else ``model.plugin_mode`` = ``fusion`` | ``refine`` plugs in the PPM
     built from the ``model.ppm_*``, ``fr_head``, ``mu_mode`` / ``lambda_mode`` options. The pose net follows
     ``model.pose_*``; the RCA form and g follow ``loss.rca_form`` / ``loss.g``.
@@ -368,12 +369,15 @@ def build_plugged(cfg: Any, seed: int | None = None) -> nn.Module:
     m = cfg.model
     if m.use_ppm and m.plugin_mode not in MODES:
         raise UserError(f"model.plugin_mode={m.plugin_mode!r}: must be one of {', '.join(MODES)}")
+    if m.decoder_weights:
+        raise UserError(f"model.decoder_weights={m.decoder_weights}: a plugged host (model.host={m.host}) "
+                        "keeps its own decoder, which PhysDepth's depth-head file does not fit: leave it unset")
     refine = m.use_ppm and m.plugin_mode == "refine"
     # The refinement head reads only the host's full-resolution depth: a host with coarser heads
     # would hold parameters no loss reaches (DDP needs every parameter used).
     with seeded(seed, "host"):
         host = build_host(m.host, m.min_depth, m.max_depth, 1 if refine else m.num_scales,
-                          m.encoder_weights)
+                          m.encoder_weights, m.input_channels)
     for head in host.decoder.dispconv:
         init_depth_head(head.conv, m.init_depth, m.min_depth, m.max_depth)
     with seeded(seed, "pose_net"):

@@ -159,6 +159,8 @@ def with_start(cfg: Config) -> tuple[Config, dict[str, str] | None]:
     if folder is None:
         return cfg, None
     files = start_files(folder)
+    if cfg.model.host:   # a plugged host keeps its own decoder: the start's depth head does not fit it
+        files.pop("decoder_weights", None)
     model = dataclasses.replace(cfg.model, **{k: str(v) for k, v in files.items()
                                               if getattr(cfg.model, k) is None})
     used = {k: v for k, v in files.items() if getattr(model, k) == str(v)}
