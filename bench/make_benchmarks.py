@@ -300,6 +300,42 @@ def main_job_sweep() -> list[str]:
                      "GT / pred 0–5 / 5–10 / 10–20 / 20–40 / 40–80 m", "code"], rows))
 
 
+def recipe() -> list[str]:
+    """The recipe table of `physdepth ablate --rows recipe` (bench/results/recipe/*.json): each
+    run's EMA val abs_rel at the end (what train.select=ema saves), the best and the last of its
+    curve (EMA and trained weights, every 100 steps), and test abs_rel; then, per condition, row
+    and seed, cosine − constant on val."""
+    runs = [json.loads(p.read_text(encoding="utf-8")) for p in sorted((RESULTS / "recipe").glob("*.json"))]
+    if not runs:
+        return ["No run recorded yet: `bench/results/recipe/` is empty."]
+    runs.sort(key=lambda r: (r["condition"], r["seed"], r["label"].split()[0] != "base", r["label"]))
+    rows, by_key = [], {}
+    for r in runs:
+        curve = r.get("curve") or []
+        best = min(curve, key=lambda c: c["val_abs_rel"]) if curve else None
+        last = curve[-1] if curve else None
+        row, schedule = r["label"].rsplit(" ", 1)
+        by_key[(r["condition"], row, r["seed"], schedule)] = r["val"]["abs_rel"]
+        rows.append([r["condition"], row, schedule, r["seed"], f"{r['val']['abs_rel']:.3f}",
+                     "–" if best is None else f"{best['val_abs_rel']:.3f} (step {best['step'] + 1})",
+                     "–" if last is None else f"{last['val_abs_rel_raw']:.3f}",
+                     f"{r['test']['abs_rel']:.3f}", (r.get("code") or {}).get("commit", "?")[:7]])
+    diffs = []
+    for (cond, row, seed, schedule), v in sorted(by_key.items()):
+        if schedule == "cosine" and (cond, row, seed, "constant") in by_key:
+            diffs.append(f"{cond} {row} s{seed}: {v - by_key[(cond, row, seed, 'constant')]:+.3f}")
+    b = runs[0]
+    return ([f"Trained with `physdepth ablate --rows recipe` from the day-pretrained start (the "
+             f"experiment's recipe: {', '.join(f'`{o}`' for o in ('train.lr=2e-4', 'loss.mask_out_of_view=false'))}), "
+             f"every run with an EMA of decay 0.995; val on the condition's val split, scored every 100 steps. "
+             f"Cosine: 50 warm-up steps, to 0.1 × LR. Records: `bench/results/recipe/*.json` "
+             f"({len(runs)} of 24: 2 conditions × 2 schedules × 2 rows × 3 seeds).", ""]
+            + table(["trained on", "row", "schedule", "seed", "val abs_rel (EMA, saved)",
+                     "best val on the curve (EMA)", "last val, trained weights", "test abs_rel", "code"], rows)
+            + ["", "Cosine − constant, val abs_rel (negative: cosine better): "
+               + ("; ".join(diffs) if diffs else "no pair recorded yet") + "."])
+
+
 def noise_floor() -> list[str]:
     d = load("noise_floor.json")
     rows = []
@@ -547,7 +583,7 @@ TABLES = {f.__name__: f for f in (machine, candidates, accuracy_latency, runtime
                                   render_speed,
                                   study_cost, video_memory, demo_load, render_cache, main_job, targets, ceiling,
                                   pretrain, experiment, rerun, mu_decision, ablation, transfer,
-                                  main_job_mix, scale_probe, noise_floor, main_job_sweep)}
+                                  main_job_mix, scale_probe, noise_floor, main_job_sweep, recipe)}
 PLACEHOLDER = re.compile(r"^\{\{(\w+)\}\}$")
 
 
