@@ -28,6 +28,7 @@ TEMPLATE = BENCH / "benchmarks_template.md"
 OUTPUT = ROOT / "BENCHMARKS.md"
 sys.path.insert(0, str(ROOT))                  # run from a checkout without an install
 
+from physdepth.config import TrainConfig  # noqa: E402
 from physdepth.experiments.physics_report import format_physics_report  # noqa: E402
 
 HOST = "ResNet-18 (Monodepth2)"                       # the latency reference of candidates.json
@@ -273,7 +274,8 @@ def main_job_alone() -> str:
     (seed, r), = d["per_seed"].items()
     rec = r["record"]
     lr = f"{r['config']['train']['lr']:.0e}".replace("e-0", "e-")
-    return (f"At the previous recipe ({rec['max_steps']} steps at LR {lr}), alone on "
+    current = (rec["max_steps"], r["config"]["train"]["lr"]) == (TrainConfig().max_steps, TrainConfig().lr)
+    return (f"At the {'current' if current else 'previous'} recipe ({rec['max_steps']} steps at LR {lr}), alone on "
             f"the machine at torch's default thread count ({rec['threads']}), as a fresh "
             f"machine runs it, seed {seed} trains in {rec['wall_s']['train'] / 60:.1f} min "
             f"({rec['wall_s']['total'] / 60:.1f} min in all) and scores {r['mean']['abs_rel']:.3f} "
@@ -327,11 +329,15 @@ def recipe() -> list[str]:
     b = runs[0]
     return ([f"Trained with `physdepth ablate --rows recipe` from the day-pretrained start (the "
              f"experiment's recipe: {', '.join(f'`{o}`' for o in ('train.lr=2e-4', 'loss.mask_out_of_view=false'))}), "
-             f"every run with an EMA of decay 0.995; val on the condition's val split, scored every 100 steps. "
+             f"every run with an EMA of decay 0.995, which is what it saves. Val and test abs_rel: the "
+             f"saved weights on the first 48 images of the condition's split, median scaling; the curve: "
+             f"the trainer's own validation every 100 steps (up to 64 val images), of the EMA and of the "
+             f"trained weights. "
              f"Cosine: 50 warm-up steps, to 0.1 × LR. Records: `bench/results/recipe/*.json` "
              f"({len(runs)} of 24: 2 conditions × 2 schedules × 2 rows × 3 seeds).", ""]
-            + table(["trained on", "row", "schedule", "seed", "val abs_rel (EMA, saved)",
-                     "best val on the curve (EMA)", "last val, trained weights", "test abs_rel", "code"], rows)
+            + table(["trained on", "row", "schedule", "seed", "val abs_rel of the saved EMA",
+                     "curve: best EMA val (step)", "curve: trained weights' val at the end", "test abs_rel",
+                     "code"], rows)
             + ["", "Cosine − constant, val abs_rel (negative: cosine better): "
                + ("; ".join(diffs) if diffs else "no pair recorded yet") + "."])
 
