@@ -29,6 +29,7 @@ OUTPUT = ROOT / "BENCHMARKS.md"
 sys.path.insert(0, str(ROOT))                  # run from a checkout without an install
 
 from physdepth.config import TrainConfig  # noqa: E402
+from physdepth.experiments.ablation import Budget  # noqa: E402
 from physdepth.experiments.physics_report import format_physics_report  # noqa: E402
 
 HOST = "ResNet-18 (Monodepth2)"                       # the latency reference of candidates.json
@@ -326,9 +327,8 @@ def recipe() -> list[str]:
     for (cond, row, seed, schedule), v in sorted(by_key.items()):
         if schedule == "cosine" and (cond, row, seed, "constant") in by_key:
             diffs.append(f"{cond} {row} s{seed}: {v - by_key[(cond, row, seed, 'constant')]:+.3f}")
-    b = runs[0]
     return ([f"Trained with `physdepth ablate --rows recipe` from the day-pretrained start (the "
-             f"experiment's recipe: {', '.join(f'`{o}`' for o in ('train.lr=2e-4', 'loss.mask_out_of_view=false'))}), "
+             f"experiment's recipe: {', '.join(f'`{o}`' for o in Budget().recipe)}), "
              f"every run with an EMA of decay 0.995, which is what it saves. Val and test abs_rel: the "
              f"saved weights on the first 48 images of the condition's split, median scaling; the curve: "
              f"the trainer's own validation every 100 steps (up to 64 val images), of the EMA and of the "

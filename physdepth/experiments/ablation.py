@@ -300,10 +300,8 @@ def start_overrides(row: Row, budget: Budget) -> list[str]:
     (a plug-in row's host takes its encoder and PPM, not the depth head)."""
     if row.scratch or not budget.pretrained:
         return []
-    overrides = pretrained_overrides(budget.pretrained)
-    if any(o.startswith("model.host=") for o in row.overrides):   # a plugged host keeps its own decoder
-        overrides = [o for o in overrides if not o.startswith("model.decoder_weights=")]
-    return overrides
+    host = next((o.split("=", 1)[1] for o in row.overrides if o.startswith("model.host=")), None)
+    return pretrained_overrides(budget.pretrained, host)
 
 
 def train_command(row: Row, seed: int, data_root: Path, run_dir: Path, budget: Budget) -> list[str]:

@@ -135,14 +135,16 @@ def start_folder(value: str, preset: str, model: ModelConfig | None = None) -> P
     return folder
 
 
-def start_files(folder: Path) -> dict[str, Path]:
+def start_files(folder: Path, host: str | None = None) -> dict[str, Path]:
     """{model field: file} of a pretrain folder: ``encoder_weights``, ``decoder_weights``,
-    ``ppm_weights`` (those it holds)."""
+    ``ppm_weights`` (those it holds). For a plugged ``host`` (``model.host``) without the depth
+    head: the host keeps its own decoder, which PhysDepth's does not fit."""
     try:
         files = json.loads((folder / "pretrain.json").read_text())["files"]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise UserError(f"{folder / 'pretrain.json'}: unreadable ({type(exc).__name__})") from None
-    return {key: (folder / name).resolve() for key, name in files.items()}
+    return {key: (folder / name).resolve() for key, name in files.items()
+            if not (host and key == "decoder_weights")}
 
 
 def model_file(name: str) -> Path | None:
@@ -158,9 +160,7 @@ def with_start(cfg: Config) -> tuple[Config, dict[str, str] | None]:
     folder = start_folder(cfg.train.start, cfg.model.preset, cfg.model)
     if folder is None:
         return cfg, None
-    files = start_files(folder)
-    if cfg.model.host:   # a plugged host keeps its own decoder: the start's depth head does not fit it
-        files.pop("decoder_weights", None)
+    files = start_files(folder, cfg.model.host)
     model = dataclasses.replace(cfg.model, **{k: str(v) for k, v in files.items()
                                               if getattr(cfg.model, k) is None})
     used = {k: v for k, v in files.items() if getattr(model, k) == str(v)}

@@ -15,7 +15,6 @@ Outputs (local safetensors, loaded through the config):
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,6 +33,7 @@ from physdepth.models.encoders import HierarchicalEncoder
 from physdepth.models.physdepth import PhysDepth
 from physdepth.models.ppm import PhysicalPriorModule
 from physdepth.models.weights import depth_head_state, save_part_weights, timm_state_dict
+from physdepth.models.zoo import start_files
 
 PRETRAIN_SEED = 7000          # street seed of the pretraining world (the ablation renders seed 1000)
 SILOG_VARIANCE = 0.85         # Eigen's λ: 1 = fully scale-invariant, 0 = plain log L2
@@ -200,11 +200,10 @@ def pretrain(out: str | Path, model_cfg=None, budget: PretrainBudget | None = No
     return summary
 
 
-def pretrained_overrides(folder: str | Path) -> list[str]:
-    """The ``model.*_weights=...`` overrides that start a run from a pretrain folder."""
+def pretrained_overrides(folder: str | Path, host: str | None = None) -> list[str]:
+    """The ``model.*_weights=...`` overrides that start a run from a pretrain folder (for a
+    plugged ``host``, its encoder and PPM only: physdepth.models.zoo.start_files)."""
     folder = Path(folder)
-    meta = folder / "pretrain.json"
-    if not meta.is_file():
+    if not (folder / "pretrain.json").is_file():
         raise UserError(f"{folder}: no pretrain.json (not a `physdepth pretrain` output)")
-    files = json.loads(meta.read_text())["files"]
-    return [f"model.{key}={(folder / name).resolve()}" for key, name in files.items()]
+    return [f"model.{key}={path}" for key, path in start_files(folder, host).items()]
