@@ -29,7 +29,7 @@ OUTPUT = ROOT / "BENCHMARKS.md"
 sys.path.insert(0, str(ROOT))                  # run from a checkout without an install
 
 from physdepth.config import TrainConfig  # noqa: E402
-from physdepth.experiments.ablation import Budget  # noqa: E402
+from physdepth.experiments.ablation import RECIPES, Budget  # noqa: E402
 from physdepth.experiments.physics_report import format_physics_report  # noqa: E402
 
 HOST = "ResNet-18 (Monodepth2)"                       # the latency reference of candidates.json
@@ -307,7 +307,7 @@ def recipe() -> list[str]:
     """The recipe table of `physdepth ablate --rows recipe` (bench/results/recipe/*.json): each
     run's EMA val abs_rel at the end (what train.select=ema saves), the best and the last of its
     curve (EMA and trained weights, every 100 steps), and test abs_rel; then, per condition, row
-    and seed, cosine − constant on val."""
+    and seed, each other recipe − constant on val."""
     runs = [json.loads(p.read_text(encoding="utf-8")) for p in sorted((RESULTS / "recipe").glob("*.json"))]
     if not runs:
         return ["No run recorded yet: `bench/results/recipe/` is empty."]
@@ -325,20 +325,22 @@ def recipe() -> list[str]:
                      f"{r['test']['abs_rel']:.3f}", (r.get("code") or {}).get("commit", "?")[:7]])
     diffs = []
     for (cond, row, seed, schedule), v in sorted(by_key.items()):
-        if schedule == "cosine" and (cond, row, seed, "constant") in by_key:
-            diffs.append(f"{cond} {row} s{seed}: {v - by_key[(cond, row, seed, 'constant')]:+.3f}")
+        if schedule != "constant" and (cond, row, seed, "constant") in by_key:
+            diffs.append(f"{cond} {row} s{seed} {schedule}: {v - by_key[(cond, row, seed, 'constant')]:+.3f}")
     return ([f"Trained with `physdepth ablate --rows recipe` from the day-pretrained start (the "
              f"experiment's recipe: {', '.join(f'`{o}`' for o in Budget().recipe)}), "
              f"every run with an EMA of decay 0.995, which is what it saves. Val and test abs_rel: the "
              f"saved weights on the first 48 images of the condition's split, median scaling; the curve: "
              f"the trainer's own validation every 100 steps (up to 64 val images), of the EMA and of the "
              f"trained weights. "
-             f"Cosine: 50 warm-up steps, to 0.1 × LR. Records: `bench/results/recipe/*.json` "
-             f"({len(runs)} of 24: 2 conditions × 2 schedules × 2 rows × 3 seeds).", ""]
+             f"Cosine: 50 warm-up steps, to 0.1 × LR. Main-job: the main job's recipe instead of the "
+             f"experiment's (constant, `train.lr=4e-4`, `loss.mask_out_of_view=true`). Records: "
+             f"`bench/results/recipe/*.json` ({len(runs)} of {2 * len(RECIPES) * 2 * 3}: 2 conditions × "
+             f"{len(RECIPES)} recipes × 2 rows × 3 seeds).", ""]
             + table(["trained on", "row", "schedule", "seed", "val abs_rel of the saved EMA",
                      "curve: best EMA val (step)", "curve: trained weights' val at the end", "test abs_rel",
                      "code"], rows)
-            + ["", "Cosine − constant, val abs_rel (negative: cosine better): "
+            + ["", "Each recipe − constant, val abs_rel (negative: it is better than constant): "
                + ("; ".join(diffs) if diffs else "no pair recorded yet") + "."])
 
 

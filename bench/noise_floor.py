@@ -9,7 +9,7 @@ Two sets of records:
   seed; the local f(R) default of the time, so PhysDepth (detached) had the +PPM row's depth
   network). Most of these records predate the `code` field; the table says how many lack it.
 - after: bench/results/recipe/ (the recipe table: common random numbers, an EMA of the weights,
-  constant LR and cosine with warm-up) and the canyon rows of bench/results/transfer/ (the
+  constant LR, cosine with warm-up, and the main job's recipe: LR 4e-4, out-of-view masked) and the canyon rows of bench/results/transfer/ (the
   defaults: constant LR + EMA, the trunk f(R), detached), each record naming its code.
 
 The null pair (+PPM against PhysDepth with the local f(R), detached) is exact under common
@@ -36,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from common import write_results  # noqa: E402
 
+from physdepth.experiments.ablation import RECIPES  # noqa: E402
 from physdepth.experiments.seeds import pairs_for_interval, pairs_for_power  # noqa: E402
 
 EFFECTS = (0.03, 0.05)
@@ -83,7 +84,7 @@ COMPARISONS = {   # (label of the set, records folder, condition, row, reference
     "after": [
         (f"{cond}: PhysDepth − base, {schedule} + EMA", "recipe", cond, f"PhysDepth {schedule}",
          f"base {schedule}", False, "recipe")
-        for cond in ("night", "fog") for schedule in ("constant", "cosine")
+        for cond in ("night", "fog") for schedule in RECIPES
     ] + [
         # the transfer study's canyon rows: the defaults (constant LR + EMA, trunk f(R), detached)
         ("night: PhysDepth − base, the defaults (transfer study, canyon)", "transfer", "night", "PhysDepth",

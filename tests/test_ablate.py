@@ -213,6 +213,22 @@ def test_train_command_carries_the_budgets_device_precision_and_resume(tmp_path)
     assert was_resumed(tmp_path / "run")
 
 
+def test_recipe_rows_train_their_own_recipe_over_the_experiments(tmp_path) -> None:
+    """The recipe table's main-job rows train at the main job's LR and masking, although the
+    budget's recipe (LR 2e-4, unmasked) is on the same command line; the others keep it."""
+    from physdepth.config import Config, apply_overrides
+
+    def trained(key: str) -> Config:
+        cmd = train_command(select(key)[0], 0, tmp_path / "data", tmp_path / "run", TOY)
+        return apply_overrides(Config(), [a for a in cmd if "=" in a and not a.startswith("-")])
+
+    main_job, constant = trained("night:recipe:base main-job"), trained("night:recipe:base constant")
+    assert (main_job.train.lr, main_job.loss.mask_out_of_view) == (4e-4, True)
+    assert (constant.train.lr, constant.loss.mask_out_of_view) == (2e-4, False)
+    assert main_job.train.schedule == constant.train.schedule == "constant"
+    assert main_job.train.ema_decay == constant.train.ema_decay == 0.995
+
+
 def test_learning_curve_joins_the_parts_of_a_resumed_run(tmp_path) -> None:
     logs = tmp_path / "logs"
     logs.mkdir()

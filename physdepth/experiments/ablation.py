@@ -44,7 +44,11 @@ AUGMENT = ["data.augment_attenuation=true", "data.augment_depth=gt", "data.augme
 # The recipes the `recipe` table compares (all with the same EMA, saved and tested).
 RECIPE_EMA = ["train.ema_decay=0.995", "train.select=ema"]
 RECIPES = {"constant": ["train.schedule=constant", *RECIPE_EMA],
-           "cosine": ["train.schedule=cosine", "train.warmup_steps=50", "train.lr_final_ratio=0.1", *RECIPE_EMA]}
+           "cosine": ["train.schedule=cosine", "train.warmup_steps=50", "train.lr_final_ratio=0.1", *RECIPE_EMA],
+           # The main job's recipe (its sweep's winner) at the experiment's budget: does the recipe
+           # that made the main job converge also narrow the seed spread? (Row overrides come after
+           # Budget.recipe on the command line, so these win over its LR and unmasked loss.)
+           "main-job": ["train.schedule=constant", "train.lr=4e-4", "loss.mask_out_of_view=true", *RECIPE_EMA]}
 # Splits every row of the physics table is scored on: a night-trained model scored in fog
 # measures transfer to air it was not trained in.
 TRANSFER_CONDITIONS = ("night", "fog", "night-fog")
