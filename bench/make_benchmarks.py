@@ -363,6 +363,24 @@ def noise_floor() -> list[str]:
                      f"pairs for ±{d['half_width']}", "differences"], rows))
 
 
+def noise_by_sequence() -> list[str]:
+    """PhysDepth − base per recipe-table pair on all test images and per test sequence
+    (bench/noise_by_sequence.py): whether the seed spread is a few scenes or the whole map."""
+    d = load("noise_by_sequence.json")
+    f = lambda v: "–" if v is None else f"{v:.3f}"  # noqa: E731
+    pairs = [[p["condition"], p["recipe"], p["seed"], f"{p['diff_first']:+.3f}",
+              f"{p['diff_all']:+.3f}", f(p["sd_across_sequences"])] for p in d["pairs"]]
+    spread = [[s["condition"], s["recipe"], len(s["seeds"]), f(s["sd_across_seeds_first"]),
+               f(s["sd_across_seeds_all"]), f(s["mean_sd_across_sequences"])] for s in d["summary"]]
+    return ([f"Each pair's saved models scored on every image of the test split (12 sequences of 10 frames) "
+             f"beside the experiment's first {d['eval_images']}; the spread of the difference across the "
+             f"12 sequences of one seed, and across seeds. {record('noise_by_sequence.json')}", ""]
+            + table(["trained on", "recipe", "seed", f"PhysDepth − base, first {d['eval_images']}",
+                     "all 120 test images", "sd across the 12 sequences"], pairs)
+            + [""] + table(["trained on", "recipe", "pairs", f"sd across seeds, first {d['eval_images']}",
+                            "all 120", "mean sd across sequences"], spread))
+
+
 def main_job_mix() -> list[str]:
     mix, canyon = load("main_job_seeds_mix.json"), load("main_job_seeds_600.json")
     so = mix["score_on"]
@@ -591,7 +609,8 @@ TABLES = {f.__name__: f for f in (machine, candidates, accuracy_latency, runtime
                                   render_speed,
                                   study_cost, video_memory, demo_load, render_cache, main_job, targets, ceiling,
                                   pretrain, experiment, rerun, mu_decision, ablation, transfer,
-                                  main_job_mix, scale_probe, noise_floor, main_job_sweep, recipe)}
+                                  main_job_mix, scale_probe, noise_floor, noise_by_sequence, main_job_sweep,
+                                  recipe)}
 PLACEHOLDER = re.compile(r"^\{\{(\w+)\}\}$")
 
 

@@ -78,3 +78,27 @@ def test_mean_ci_uses_students_t_beyond_the_table() -> None:
     sd = math.sqrt(sum((v - mean) ** 2 for v in values) / 10)
     assert half == pytest.approx(2.2281 * sd / math.sqrt(11), rel=1e-4)
     assert st.mean_ci([0.1, 0.3])[1] == pytest.approx(12.706 * math.sqrt(0.02) / math.sqrt(2))
+
+
+def _bench(name: str):
+    path = BENCH.parent / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_noise_by_sequence_tells_a_global_shift_from_a_few_scenes() -> None:
+    nbs = _bench("noise_by_sequence")
+    names = [f"seq{s:03d}/{i:06d}" for s in (48, 49, 50) for i in range(4)]
+    base = [(n, 0.3 + 0.01 * k) for k, n in enumerate(names)]
+    shifted = [(n, v - 0.05) for n, v in base]                       # better everywhere by 0.05
+    one_scene = [(n, v - (0.15 if n.startswith("seq048") else 0.0)) for n, v in base]
+    glob = nbs.pair_summary(shifted, base, first=4)
+    assert glob["diff_all"] == pytest.approx(-0.05) and glob["sd_across_sequences"] == pytest.approx(0, abs=1e-12)
+    assert glob["sequences"] == 3 and glob["images"] == 12
+    local = nbs.pair_summary(one_scene, base, first=4)
+    assert local["diff_first"] == pytest.approx(-0.15) and local["diff_all"] == pytest.approx(-0.05)
+    assert local["sd_across_sequences"] == pytest.approx(0.0866, abs=1e-4)   # sd of (-0.15, 0, 0)
+    with pytest.raises(AssertionError, match="different images"):
+        nbs.pair_summary(shifted[1:], base[1:][::-1], first=4)
