@@ -47,6 +47,10 @@ _PATCHED_CLI = ("import dataclasses, sys\n"
                 "sys.exit(main())\n")
 
 
+# main_job_sweep's variant that is today's main-job recipe: its run is seed 0 of main_job_seeds.
+REFERENCE_VARIANT = "steps1000+lr4e-4+mask-oov"
+
+
 @contextlib.contextmanager
 def headlights_off() -> Iterator[None]:
     """The synthetic night without headlights, in this process, for the duration."""
@@ -93,7 +97,11 @@ def main() -> None:
     with headlights_off():
         bands_off = probe(model, "night", "canyon", clips, with_pose=True)
     bands_on = probe(model, "night", "canyon", clips, with_pose=True)
-    reference = json.loads((ROOT / "bench" / "results" / "main_job_seeds.json").read_text())["per_seed"]["0"]
+    results = ROOT / "bench" / "results"
+    reference = json.loads((results / "main_job_seeds.json").read_text())["per_seed"]["0"]
+    # The same model (the main job's recipe, seed 0, one thread: equal test metrics), probed.
+    probed = json.loads((results / "main_job_sweep.json").read_text())["variants"][REFERENCE_VARIANT]
+    assert probed["test_abs_rel"] == reference["mean"]["abs_rel"], "the sweep's default is not seed 0"
     result = {
         "trained_on": "synth:night with headlight_intensity=0 (everything else the main job's)",
         "seed": 0, "threads": args.threads, "quick": args.quick,
@@ -102,7 +110,10 @@ def main() -> None:
         "translation_over_distance": {"headlights_off": bands_off["translation_over_distance"],
                                       "night": bands_on["translation_over_distance"]},
         "reference_main_job_seed0": {"record": "bench/results/main_job_seeds.json", **summary(reference),
-                                     "code": reference["record"]["git"]},
+                                     "code": reference["record"]["git"],
+                                     "bands_night": probed["probe"]["ratio_by_depth"],
+                                     "translation_over_distance": probed["probe"]["translation_over_distance"],
+                                     "bands_record": f"bench/results/main_job_sweep.json ({REFERENCE_VARIANT})"},
         "code": metrics["run"]["git"], "scored_with": git_state(),
     }
     write_results("headlights_off_quick" if args.quick else "headlights_off", result, {run_dir: "RUNS"})
