@@ -9,8 +9,10 @@ Two sets of records:
   seed; the local f(R) default of the time, so PhysDepth (detached) had the +PPM row's depth
   network). Most of these records predate the `code` field; the table says how many lack it.
 - after: bench/results/recipe/ (the recipe table: common random numbers, an EMA of the weights,
-  constant LR, cosine with warm-up, and the main job's recipe: LR 4e-4, out-of-view masked) and the canyon rows of bench/results/transfer/ (the
-  defaults: constant LR + EMA, the trunk f(R), detached), each record naming its code.
+  constant LR, cosine with warm-up, and the main job's recipe: LR 4e-4, out-of-view masked),
+  each record naming its code. The transfer study's canyon night rows (bench/results/transfer/)
+  are the same trainings as the constant rows (the defaults: constant LR + EMA, the trunk f(R),
+  detached) and score the same to 1e-8, so they are not counted twice.
 
 The null pair (+PPM against PhysDepth with the local f(R), detached) is exact under common
 random numbers: the two train to bit-identical depth networks (tests/test_null_pair.py), so its
@@ -85,10 +87,6 @@ COMPARISONS = {   # (label of the set, records folder, condition, row, reference
         (f"{cond}: PhysDepth − base, {schedule} + EMA", "recipe", cond, f"PhysDepth {schedule}",
          f"base {schedule}", False, "recipe")
         for cond in ("night", "fog") for schedule in RECIPES
-    ] + [
-        # the transfer study's canyon rows: the defaults (constant LR + EMA, trunk f(R), detached)
-        ("night: PhysDepth − base, the defaults (transfer study, canyon)", "transfer", "night", "PhysDepth",
-         "base", False, "transfer"),
     ],
 }
 

@@ -214,8 +214,9 @@ def test_train_command_carries_the_budgets_device_precision_and_resume(tmp_path)
 
 
 def test_recipe_rows_train_their_own_recipe_over_the_experiments(tmp_path) -> None:
-    """The recipe table's main-job rows train at the main job's LR and masking, although the
-    budget's recipe (LR 2e-4, unmasked) is on the same command line; the others keep it."""
+    """The recipe table's main-job rows and every decide2 row train at the main job's LR and
+    masking, although the budget's recipe (LR 2e-4, unmasked) is on the same command line; the
+    other recipe rows keep it."""
     from physdepth.config import Config, apply_overrides
 
     def trained(key: str) -> Config:
@@ -227,6 +228,13 @@ def test_recipe_rows_train_their_own_recipe_over_the_experiments(tmp_path) -> No
     assert (constant.train.lr, constant.loss.mask_out_of_view) == (2e-4, False)
     assert main_job.train.schedule == constant.train.schedule == "constant"
     assert main_job.train.ema_decay == constant.train.ema_decay == 0.995
+    # The pinned main-job recipe is today's default recipe (a moved default must move it, or say why).
+    default = Config()
+    fields = lambda c: (c.train.lr, c.train.schedule, c.train.ema_decay, c.train.select, c.loss.mask_out_of_view)  # noqa: E731
+    assert fields(main_job) == fields(default)
+    # v2 of the deciding experiment trains every row on it, whatever the budget's own recipe.
+    for row in select("decide2"):
+        assert fields(trained(row.key)) == fields(default), row.key
 
 
 def test_learning_curve_joins_the_parts_of_a_resumed_run(tmp_path) -> None:

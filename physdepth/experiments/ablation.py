@@ -43,12 +43,15 @@ OLD_DEFAULT = [*DETACHED, "model.mu_mode=pixel", "model.lambda_mode=pixel", "mod
 AUGMENT = ["data.augment_attenuation=true", "data.augment_depth=gt", "data.augment_airlight=dark"]
 # The recipes the `recipe` table compares (all with the same EMA, saved and tested).
 RECIPE_EMA = ["train.ema_decay=0.995", "train.select=ema"]
+# The main job's recipe (its sweep's winner, today's TrainConfig / LossConfig defaults), pinned so
+# that rows recorded with it train the same after a default moves.
+MAIN_JOB_RECIPE = ["train.schedule=constant", "train.lr=4e-4", "loss.mask_out_of_view=true", *RECIPE_EMA]
 RECIPES = {"constant": ["train.schedule=constant", *RECIPE_EMA],
            "cosine": ["train.schedule=cosine", "train.warmup_steps=50", "train.lr_final_ratio=0.1", *RECIPE_EMA],
            # The main job's recipe (its sweep's winner) at the experiment's budget: does the recipe
            # that made the main job converge also narrow the seed spread? (Row overrides come after
            # Budget.recipe on the command line, so these win over its LR and unmasked loss.)
-           "main-job": ["train.schedule=constant", "train.lr=4e-4", "loss.mask_out_of_view=true", *RECIPE_EMA]}
+           "main-job": MAIN_JOB_RECIPE}
 # Splits every row of the physics table is scored on: a night-trained model scored in fog
 # measures transfer to air it was not trained in.
 TRANSFER_CONDITIONS = ("night", "fog", "night-fog")
@@ -140,9 +143,12 @@ def _rows() -> list[Row]:
         # d_R learns detached first (fog: 0.40 at 1000 steps), then pulls gently on the depth.
         add("physics", "PhysDepth attached from step 500 at weight 0.1",
             [*DETACHED, "loss.rca_attach_after=500", "loss.rca_attach_weight=0.1"], cond)
+    # The experiment that decides, v2, trains on the training issue's recipe, the main job's: at
+    # this budget it halved the night paired sd against the experiment's older recipe (recipe
+    # table: 0.017 against 0.036, three seeds) and trained base 0.04 further.
     for label, ov in DECIDE2:
         for cond in ("night", "fog"):
-            add("decide2", label, ov, cond)
+            add("decide2", label, [*ov, *MAIN_JOB_RECIPE], cond)
     for cond in ("night", "fog"):
         add("main", "base", BASE, cond)
         add("main", "+PPM", ["model.use_ppm=true", "loss.rca=0"], cond)
