@@ -363,6 +363,33 @@ def noise_floor() -> list[str]:
                      f"pairs for ±{d['half_width']}", "differences"], rows))
 
 
+def headlights() -> list[str]:
+    """bench/night_basin.py's landscape near the camera and bench/headlights_off.py's training."""
+    basin, off = load("night_basin.json"), load("headlights_off.json")
+    rows = []
+    for cond, bands in basin["conditions"].items():
+        for band, r in bands.items():
+            rows.append([cond, band, f"{r['by_scale']['1']:.3f}", f"{r['by_scale']['1.5']:.3f}",
+                         f"{r['by_scale']['5']:.3f}", f"{r['identity']:.3f}",
+                         f"{r['share_automasked_at_true_depth']:.0%}"])
+    ref = off["reference_main_job_seed0"]
+    bands = lambda b: " / ".join(f"{v['gt_over_pred']:.2f}" for v in b.values())  # noqa: E731
+    trained = [["night (the main job, seed 0)", "night", f"{ref['abs_rel']:.3f}", f"{ref['ratio_median']:.3f}",
+                bands(ref["bands_night"]), ref["code"]["commit"][:7]],
+               ["night, headlights off", "night, headlights off", f"{off['test_headlights_off']['abs_rel']:.3f}",
+                f"{off['test_headlights_off']['ratio_median']:.3f}", bands(off["bands_headlights_off"]),
+                off["code"]["commit"][:7]],
+               ["night, headlights off", "night", f"{off['test_night']['abs_rel']:.3f}",
+                f"{off['test_night']['ratio_median']:.3f}", bands(off["bands_night"]), off["code"]["commit"][:7]]]
+    return ([record("night_basin.json"), ""]
+            + table(["condition", "true depth", "error at × 1", "× 1.5", "× 5", "identity",
+                     "automasked at the true depth"], rows)
+            + ["", f"Seed {off['seed']}, {off['threads']} torch thread; GT / pred per band from bench/scale_probe.py's "
+               f"probe (12 val clips). {record('headlights_off.json', 'main_job_seeds.json', 'main_job_sweep.json')}", ""]
+            + table(["trained on", "tested on", "abs_rel", "median-scaling ratio",
+                     "GT / pred 0–5 / 5–10 / 10–20 / 20–40 / 40–80 m", "code"], trained))
+
+
 def noise_by_sequence() -> list[str]:
     """PhysDepth − base per recipe-table pair on all test images and per test sequence
     (bench/noise_by_sequence.py): whether the seed spread is a few scenes or the whole map."""
@@ -609,7 +636,7 @@ TABLES = {f.__name__: f for f in (machine, candidates, accuracy_latency, runtime
                                   render_speed,
                                   study_cost, video_memory, demo_load, render_cache, main_job, targets, ceiling,
                                   pretrain, experiment, rerun, mu_decision, ablation, transfer,
-                                  main_job_mix, scale_probe, noise_floor, noise_by_sequence, main_job_sweep,
+                                  main_job_mix, scale_probe, noise_floor, noise_by_sequence, headlights, main_job_sweep,
                                   recipe)}
 PLACEHOLDER = re.compile(r"^\{\{(\w+)\}\}$")
 
