@@ -62,12 +62,6 @@ def headlights_off() -> Iterator[None]:
         render.CONDITIONS["night"] = night
 
 
-def patched_command(cmd: list[str]) -> list[str]:
-    """main_job_seeds' `python -m physdepth train ...` as `python -c <patch> train ...`."""
-    assert cmd[1:3] == ["-m", "physdepth"], cmd
-    return [cmd[0], "-c", _PATCHED_CLI, *cmd[3:]]
-
-
 def summary(metrics: dict[str, Any]) -> dict[str, float]:
     """abs_rel, δ<1.25 and the median-scaling ratio of a metrics.json, a score_on result or a
     main_job_seeds per-seed entry (the ratio under `ratio_stats` or `ratio`)."""
@@ -84,12 +78,8 @@ def main() -> None:
     args = parser.parse_args()
     run_dir = args.runs.resolve()
     cache = f"data.cache_dir={run_dir / 'render-cache'}"
-    original = main_job_seeds.train_command
-    main_job_seeds.train_command = lambda *a, **k: patched_command(original(*a, **k))
-    try:
-        metrics = main_job_seeds.run_seed(0, run_dir, args.threads, args.quick, overrides=[cache])
-    finally:
-        main_job_seeds.train_command = original
+    metrics = main_job_seeds.run_seed(0, run_dir, args.threads, args.quick, overrides=[cache],
+                                      entry=("-c", _PATCHED_CLI))
     set_threads(args.threads)
     on_night = main_job_seeds.score_on(run_dir, metrics, "synth:night")          # headlights on
     model, _ = load_model(run_dir)

@@ -80,10 +80,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def train_command(seed: int, run_dir: Path, threads: int, quick: bool, resume: bool,
-                  data: str | None = None, overrides: Sequence[str] = ()) -> list[str]:
+                  data: str | None = None, overrides: Sequence[str] = (),
+                  entry: Sequence[str] = ("-m", "physdepth")) -> list[str]:
     """The `physdepth train` command line of one seed (the default budget unless quick), with
-    config ``overrides`` last."""
-    cmd = [sys.executable, "-m", "physdepth", "train", "--seed", str(seed), "--out", str(run_dir),
+    config ``overrides`` last; ``entry``: what the interpreter runs, the CLI by default (a
+    bench may give ``("-c", code)`` that changes something and then starts the CLI)."""
+    cmd = [sys.executable, *entry, "train", "--seed", str(seed), "--out", str(run_dir),
            "--no-progress", *(["--data", data] if data else [])]
     if threads:
         cmd += ["--threads", str(threads)]
@@ -93,7 +95,7 @@ def train_command(seed: int, run_dir: Path, threads: int, quick: bool, resume: b
 
 
 def run_seed(seed: int, run_dir: Path, threads: int, quick: bool, data: str | None = None,
-             overrides: Sequence[str] = ()) -> dict[str, Any]:
+             overrides: Sequence[str] = (), entry: Sequence[str] = ("-m", "physdepth")) -> dict[str, Any]:
     """Train and evaluate one seed unless its metrics.json exists; returns that metrics.json."""
     metrics = run_dir / "metrics.json"
     if metrics.is_file():
@@ -101,7 +103,7 @@ def run_seed(seed: int, run_dir: Path, threads: int, quick: bool, data: str | No
         return json.loads(metrics.read_text())
     ckpts = run_dir / "checkpoints"
     resume = (ckpts / "last.ckpt").is_file()
-    cmd = train_command(seed, run_dir, threads, quick, resume, data, overrides)
+    cmd = train_command(seed, run_dir, threads, quick, resume, data, overrides, entry)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     if not threads:  # a fresh machine's shell sets neither: torch then takes one thread per core
         env.pop("OMP_NUM_THREADS", None)

@@ -35,12 +35,11 @@ from common import set_threads, write_results  # noqa: E402  (also puts the chec
 from physdepth.data.synth.dataset import render_sequence  # noqa: E402
 from physdepth.data.synth.render import Condition, get_condition  # noqa: E402
 from physdepth.geometry import warp  # noqa: E402
-from physdepth.losses.photometric import reprojection_error, select_channels  # noqa: E402
+from physdepth.losses.photometric import photometric_loss, select_channels  # noqa: E402
 from physdepth.training.reproducibility import git_state  # noqa: E402
 
 BANDS = ((0, 5), (5, 10), (10, 20), (20, 40), (40, 80))
 SCALES = (0.5, 0.7, 0.85, 1.0, 1.2, 1.5, 2.0, 3.0, 5.0)
-_EXCLUDED = 1e4
 
 
 def conditions() -> dict[str, Condition]:
@@ -50,11 +49,11 @@ def conditions() -> dict[str, Condition]:
 
 
 def clip_errors(cond: Condition, index: int) -> tuple[np.ndarray, np.ndarray]:
-    """(len(SCALES) + 1, H, W) per-pixel errors (true depth × s for each s, then the identity)
-    and the target's true depth of one val clip."""
+    """(len(SCALES) + 1, H, W) per-pixel errors (true depth × s for each s, then the identity;
+    NaN where no warped source lands in view) and the target's true depth of one val clip."""
     fr = render_sequence(cond, n_frames=3, height=96, width=320, split="val", index=index, noise=False)
     frames = select_channels(torch.tensor(fr.rgb.transpose(0, 3, 1, 2).copy()), "R")
-    target, sources = frames[1:2], (frames[0:1], frames[2:3])
+    target, sources = frames[1:2], frames[[0, 2]][None]                    # (1, C, H, W), (1, 2, C, H, W)
     K = torch.tensor(fr.K, dtype=torch.float32)[None]
     true = torch.tensor(fr.depth[1], dtype=torch.float32)[None, None]
     true = torch.where(true > 0, true, torch.full_like(true, 80.0))        # the sky: far
@@ -62,13 +61,13 @@ def clip_errors(cond: Condition, index: int) -> tuple[np.ndarray, np.ndarray]:
     poses = [torch.tensor(np.linalg.inv(fr.poses[s]) @ fr.poses[1], dtype=torch.float32)[None] for s in (0, 2)]
     rows = []
     for s in SCALES:
-        per_source = []
-        for src, T in zip(sources, poses):
-            warped, valid = warp(src, true * s, T, K)
-            err = reprojection_error(warped, target)
-            per_source.append(torch.where(valid, err, torch.full_like(err, _EXCLUDED)))
-        rows.append(torch.minimum(*per_source)[0, 0])
-    rows.append(torch.minimum(*(reprojection_error(src, target) for src in sources))[0, 0])
+        warps = [warp(sources[:, j], true * s, T, K) for j, T in enumerate(poses)]
+        warped = torch.stack([w for w, _ in warps], 1)
+        valid = torch.stack([v for _, v in warps], 1)
+        # the training loss's per-pixel minimum over the sources, out-of-view samples left out
+        result = photometric_loss(target, warped, valid=valid, automask=False)
+        rows.append(torch.where(result.counted, result.error, torch.nan)[0, 0])
+    rows.append(photometric_loss(target, sources, automask=False).error[0, 0])   # the identity
     return torch.stack(rows).numpy(), fr.depth[1]
 
 
@@ -83,10 +82,10 @@ def landscape(cond: Condition, clips: int) -> dict[str, Any]:
         for b, (lo, hi) in enumerate(BANDS):
             band = (depth > lo) & (depth <= hi)
             for i, err in enumerate(errors):
-                used = band & (err < _EXCLUDED / 2)
+                used = band & ~np.isnan(err)
                 total[i, b] += err[used].sum()
                 count[i, b] += used.sum()
-            seen = band & (errors[one] < _EXCLUDED / 2)
+            seen = band & ~np.isnan(errors[one])
             pixels[b] += seen.sum()
             dropped[b] += (seen & (errors[-1] < errors[one])).sum()                 # the automask's call
     mean = total / np.maximum(count, 1)

@@ -28,9 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from common import set_threads, write_results  # noqa: E402
 
-from physdepth.data.readers.folder import FolderDataset  # noqa: E402
-from physdepth.evaluation.evaluate import dataset_protocol, evaluate  # noqa: E402
-from physdepth.experiments.ablation import Budget  # noqa: E402
+from physdepth.experiments.ablation import Budget, score_split  # noqa: E402
 from physdepth.runtime import load as runtime_load  # noqa: E402
 
 RECORDS = ROOT / "results" / "recipe"
@@ -39,9 +37,7 @@ RECORDS = ROOT / "results" / "recipe"
 def per_image(run: Path, data_root: Path, budget: Budget) -> list[tuple[str, float]]:
     """(image name, abs_rel) of the run's saved model on every test image, as the experiment
     scores them (median scaling, synthetic z-depth)."""
-    ds = FolderDataset(data_root, "test", budget.height, budget.width, with_sources=False)
-    proto = dataset_protocol(f"folder:{data_root}", "test", gt_source="synthetic z-depth")
-    result = evaluate(runtime_load.load(run), ds, proto, batch_size=8, progress=False)
+    result = score_split(runtime_load.load(run), data_root, "test", budget)
     return [(r["name"], r["abs_rel"]) for r in result.per_image]
 
 

@@ -48,9 +48,8 @@ RECIPE_EMA = ["train.ema_decay=0.995", "train.select=ema"]
 MAIN_JOB_RECIPE = ["train.schedule=constant", "train.lr=4e-4", "loss.mask_out_of_view=true", *RECIPE_EMA]
 RECIPES = {"constant": ["train.schedule=constant", *RECIPE_EMA],
            "cosine": ["train.schedule=cosine", "train.warmup_steps=50", "train.lr_final_ratio=0.1", *RECIPE_EMA],
-           # The main job's recipe (its sweep's winner) at the experiment's budget: does the recipe
-           # that made the main job converge also narrow the seed spread? (Row overrides come after
-           # Budget.recipe on the command line, so these win over its LR and unmasked loss.)
+           # at the experiment's budget: does it narrow the seed spread too? (Row overrides come
+           # after Budget.recipe on the command line, so these win over its LR and unmasked loss.)
            "main-job": MAIN_JOB_RECIPE}
 # Splits every row of the physics table is scored on: a night-trained model scored in fog
 # measures transfer to air it was not trained in.
@@ -403,15 +402,22 @@ def learning_curve(run_dir: Path) -> list[dict]:
     return [points[s] for s in sorted(points)]
 
 
-def _score(predict_fn: Any, data_root: Path, split: str, budget: Budget, name: str | None = None
-           ) -> dict[str, float]:
-    """Mean Eigen metrics of ``predict_fn`` on the first ``budget.eval_images`` of a split."""
+def score_split(predict_fn: Any, data_root: Path, split: str, budget: Budget, images: int | None = None,
+                name: str | None = None) -> Any:
+    """The EvalResult (per image and mean) of ``predict_fn`` on the first ``images`` of a split
+    of an ablation data folder (None: all of them), as the experiment scores its rows."""
     import torch
 
     ds = FolderDataset(data_root, split, budget.height, budget.width, with_sources=False)
-    subset = torch.utils.data.Subset(ds, range(min(len(ds), budget.eval_images)))
+    subset = ds if images is None else torch.utils.data.Subset(ds, range(min(len(ds), images)))
     proto = dataset_protocol(f"folder:{data_root}", split, gt_source="synthetic z-depth")
-    return evaluate(predict_fn, subset, proto, batch_size=8, progress=False, name=name).mean
+    return evaluate(predict_fn, subset, proto, batch_size=8, progress=False, name=name)
+
+
+def _score(predict_fn: Any, data_root: Path, split: str, budget: Budget, name: str | None = None
+           ) -> dict[str, float]:
+    """Mean Eigen metrics of ``predict_fn`` on the first ``budget.eval_images`` of a split."""
+    return score_split(predict_fn, data_root, split, budget, budget.eval_images, name).mean
 
 
 def score_run(run_dir: Path, data_root: Path, budget: Budget,
