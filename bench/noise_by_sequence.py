@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 from common import set_threads, write_results  # noqa: E402
 
 from physdepth.experiments.ablation import Budget, score_split  # noqa: E402
+from physdepth.training.reproducibility import git_state  # noqa: E402
 from physdepth.runtime import load as runtime_load  # noqa: E402
 
 RECORDS = ROOT / "results" / "recipe"
@@ -93,7 +94,8 @@ def build(runs: Path) -> dict[str, Any]:
                         "sd_across_seeds_first": spread("diff_first"), "sd_across_seeds_all": spread("diff_all"),
                         "mean_sd_across_sequences": statistics.fmean(p["sd_across_sequences"] for p in group)})
     return {"eval_images": budget.eval_images, "pairs": pairs, "summary": summary,
-            "records": "bench/results/recipe/"}
+            "records": "bench/results/recipe/ (each names the code it was trained with)",
+            "scored_with": git_state()}
 
 
 def markdown(result: dict[str, Any]) -> str:
